@@ -1,0 +1,1 @@
+"""pickbrain: retrieval-augmented RL path planning for fruit-picking robot arms."""

@@ -1,0 +1,1 @@
+"""Contract data models, frames and scene features (pure data; no simulator)."""

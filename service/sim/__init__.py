@@ -1,0 +1,1 @@
+"""PyBullet world: kinematics, collision, virtual execution, reward and the contract's checker."""

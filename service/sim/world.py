@@ -1,0 +1,299 @@
+"""A scene loaded into the process's PyBullet client: FK, validated IK, collision and motion checks,
+virtual execution of actions.
+
+Several `World`s may share one client: each keeps its own obstacle bodies and only queries contacts
+against them, so a worker can cache worlds for many scenes. The robot body is shared per robot kind.
+"""
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import pybullet
+
+from service.scene.geometry import normalize, quat_angle, slerp, z_axis
+from service.scene.models import BoxObstacle, CapsuleSegment, Scene, SphereObstacle
+from service.scene.robots import ROBOTS, RobotSpec
+from service.sim.client import get_client
+
+MOTION_RESOLUTION = 0.01
+"""Largest joint step (rad) between configurations checked along a segment, as the contract's checker."""
+IK_POSITION_TOL = 1e-3
+IK_ORIENTATION_TOL = 1e-2
+CUT_DELTA = 0.02
+CUT_EPSILON = 0.15
+
+
+@dataclass(frozen=True)
+class Pose:
+    position: np.ndarray
+    """(3,) tool origin, world frame."""
+    quaternion: np.ndarray
+    """(4,) tool orientation [x, y, z, w], world frame."""
+
+    @property
+    def z(self) -> np.ndarray:
+        return z_axis(self.quaternion)
+
+    def as_list(self) -> list[float]:
+        return [*map(float, self.position), *map(float, self.quaternion)]
+
+
+class IKReason(str, enum.Enum):
+    ok = "ok"
+    not_converged = "not_converged"
+    joint_limits = "joint_limits"
+
+
+@dataclass(frozen=True)
+class IKSolution:
+    q: np.ndarray | None
+    success: bool
+    reason: IKReason
+    position_error: float = math.inf
+    orientation_error: float = math.inf
+
+
+class ExecStatus(str, enum.Enum):
+    valid = "valid"
+    invalid_ik = "invalid_ik"
+    collision = "collision"
+
+
+@dataclass(frozen=True)
+class Execution:
+    status: ExecStatus
+    q: np.ndarray
+    """(7,) the configuration reached; on failure the configuration the move started from."""
+    pose: Pose
+    """Pose reached (on failure: the commanded pose)."""
+
+    @property
+    def valid(self) -> bool:
+        return self.status is ExecStatus.valid
+
+
+class _Robot:
+    """The robot body of one kind inside one client, with joint bookkeeping."""
+
+    def __init__(self, client, spec: RobotSpec):
+        self.client = client
+        self.spec = spec
+        self.body = client.loadURDF(spec.urdf, useFixedBase=True)
+        names = {}
+        self.movable: list[int] = []
+        for j in range(client.getNumJoints(self.body)):
+            info = client.getJointInfo(self.body, j)
+            names[info[1].decode()] = j
+            names[info[12].decode()] = j
+            if info[2] != pybullet.JOINT_FIXED:
+                self.movable.append(j)
+        self.arm = [names[n] for n in spec.joint_names]
+        self.tool = names[spec.tool_link]
+        # IK returns one value per movable joint; arm joints are found at these positions.
+        self.arm_in_movable = [self.movable.index(j) for j in self.arm]
+        self.links = list(range(-1, client.getNumJoints(self.body)))
+        self._q: np.ndarray | None = None
+
+    def set(self, q: np.ndarray) -> None:
+        q = np.asarray(q, dtype=float)
+        if self._q is not None and np.array_equal(q, self._q):
+            return
+        for j, v in zip(self.arm, q):
+            self.client.resetJointState(self.body, j, float(v))
+        self._q = q.copy()
+
+    def tool_pose(self) -> Pose:
+        st = self.client.getLinkState(self.body, self.tool, computeForwardKinematics=True)
+        return Pose(np.asarray(st[4]), np.asarray(st[5]))
+
+
+_robots: dict[tuple[int, str], _Robot] = {}
+
+
+def _robot_for(client, spec: RobotSpec) -> _Robot:
+    key = (id(client), spec.name)
+    if key not in _robots:
+        _robots[key] = _Robot(client, spec)
+    return _robots[key]
+
+
+def _capsule_shape(client, seg: CapsuleSegment, visual: bool, color) -> tuple[int, int, list, list]:
+    a, b = np.asarray(seg.a), np.asarray(seg.b)
+    length = float(np.linalg.norm(b - a))
+    # A PyBullet capsule's axis is its local z: rotate z onto (b - a).
+    z = (b - a) / length
+    axis = np.cross([0.0, 0.0, 1.0], z)
+    s = np.linalg.norm(axis)
+    if s < 1e-9:
+        quat = [0.0, 0.0, 0.0, 1.0] if z[2] > 0 else [1.0, 0.0, 0.0, 0.0]
+    else:
+        angle = math.atan2(s, z[2])
+        quat = list(np.append(axis / s * math.sin(angle / 2), math.cos(angle / 2)))
+    col = client.createCollisionShape(pybullet.GEOM_CAPSULE, radius=seg.radius, height=length)
+    vis = client.createVisualShape(pybullet.GEOM_CAPSULE, radius=seg.radius, length=length,
+                                   rgbaColor=color) if visual else -1
+    return col, vis, list((a + b) / 2), quat
+
+
+class World:
+    """A scene in the simulator. Build with `World(scene)`; release with `close()`."""
+
+    def __init__(self, scene: Scene, visual: bool = False, client=None):
+        self.scene = scene
+        self.client = client or get_client()
+        self.spec = ROBOTS[scene.robot]
+        self.robot = _robot_for(self.client, self.spec)
+        self.obstacle_bodies: list[int] = []
+        self.free_bodies: list[int] = []
+        self._build(visual)
+        self._obstacle_set = frozenset(self.obstacle_bodies)
+
+    def _add(self, col: int, vis: int, pos, quat) -> int:
+        return self.client.createMultiBody(baseMass=0, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
+                                           basePosition=pos, baseOrientation=quat)
+
+    def _build(self, visual: bool) -> None:
+        c = self.client
+        brown, green, red, orange = [0.45, 0.3, 0.15, 1], [0.2, 0.6, 0.2, 1], [0.85, 0.1, 0.1, 1], [0.95, 0.5, 0.1, 1]
+        self.obstacle_bodies.append(self._add(*_capsule_shape(c, self.scene.main_branch, visual, brown)))
+        for ob in self.scene.obstacles:
+            if isinstance(ob, SphereObstacle):
+                col = c.createCollisionShape(pybullet.GEOM_SPHERE, radius=ob.radius)
+                vis = c.createVisualShape(pybullet.GEOM_SPHERE, radius=ob.radius, rgbaColor=orange) if visual else -1
+                self.obstacle_bodies.append(self._add(col, vis, list(ob.center), [0, 0, 0, 1]))
+            elif isinstance(ob, BoxObstacle):
+                col = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=list(ob.half_extents))
+                vis = c.createVisualShape(pybullet.GEOM_BOX, halfExtents=list(ob.half_extents),
+                                          rgbaColor=green) if visual else -1
+                self.obstacle_bodies.append(self._add(col, vis, list(ob.center), list(ob.quaternion)))
+            else:
+                self.obstacle_bodies.append(self._add(*_capsule_shape(c, ob, visual, brown)))
+        if visual:
+            # Fruit and target branch are drawn but never collide: the cutter must reach them.
+            fr = self.scene.fruit
+            vis = c.createVisualShape(pybullet.GEOM_SPHERE, radius=fr.radius, rgbaColor=red)
+            self.free_bodies.append(c.createMultiBody(0, -1, vis, basePosition=list(fr.center)))
+            _, vis, pos, quat = _capsule_shape(c, self.scene.target_branch, True, [0.3, 0.8, 0.3, 1])
+            self.free_bodies.append(c.createMultiBody(0, -1, vis, basePosition=pos, baseOrientation=quat))
+
+    def close(self) -> None:
+        for b in self.obstacle_bodies + self.free_bodies:
+            self.client.removeBody(b)
+        self.obstacle_bodies, self.free_bodies = [], []
+
+    def __enter__(self) -> "World":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- kinematics -------------------------------------------------------------------------------
+    def fk(self, q: np.ndarray) -> Pose:
+        """(7,) joint angles -> tool pose in the world frame."""
+        self.robot.set(q)
+        return self.robot.tool_pose()
+
+    def ik(self, position: np.ndarray, quaternion: np.ndarray, seed: np.ndarray | None = None,
+           refinements: int = 4) -> IKSolution:
+        """Tool pose -> joint angles, validated: limits, position and orientation residuals.
+
+        PyBullet's IK starts from the simulated state and one call is often inaccurate, so it is
+        refined from its own answer a few times; the answer is then checked rather than trusted.
+        """
+        position = np.asarray(position, float)
+        quaternion = normalize(quaternion)
+        q = np.asarray(self.spec.rest if seed is None else seed, float)
+        best: IKSolution | None = None
+        for _ in range(refinements):
+            self.robot.set(q)
+            sol = self.client.calculateInverseKinematics(
+                self.robot.body, self.robot.tool, list(position), list(quaternion),
+                maxNumIterations=60, residualThreshold=1e-6)
+            q = np.asarray(sol, float)[self.robot.arm_in_movable]
+            pose = self.fk(q)
+            perr = float(np.linalg.norm(pose.position - position))
+            oerr = quat_angle(pose.quaternion, quaternion)
+            if perr <= IK_POSITION_TOL and oerr <= IK_ORIENTATION_TOL:
+                if self.spec.within_limits(q):
+                    return IKSolution(q, True, IKReason.ok, perr, oerr)
+                best = IKSolution(q, False, IKReason.joint_limits, perr, oerr)
+                clipped = np.clip(q, self.spec.lower_array, self.spec.upper_array)
+                q = clipped
+                continue
+            if best is None or perr < best.position_error:
+                best = IKSolution(q, False, IKReason.not_converged, perr, oerr)
+        return best  # type: ignore[return-value]
+
+    def ik_restarts(self, position: np.ndarray, quaternion: np.ndarray, seeds: list[np.ndarray]) -> IKSolution:
+        """First successful IK over several seeds (e.g. current q, rest pose, random)."""
+        last = None
+        for s in seeds:
+            last = self.ik(position, quaternion, s)
+            if last.success:
+                return last
+        return last  # type: ignore[return-value]
+
+    # -- collision --------------------------------------------------------------------------------
+    def in_collision(self, q: np.ndarray, margin: float = 0.0) -> bool:
+        """Does any robot link come within `margin` (m) of an obstacle or the main branch at q?
+
+        One broadphase pass plus a contact read is ~10x cheaper than getClosestPoints per body and
+        agreed with it on every one of 500 random configurations (see tests); `margin` must stay
+        below Bullet's contact breaking threshold (0.02 m).
+        """
+        self.robot.set(q)
+        self.client.performCollisionDetection()
+        for cp in self.client.getContactPoints(bodyA=self.robot.body):
+            if cp[2] in self._obstacle_set and cp[8] <= margin:
+                return True
+        return False
+
+    def in_contact_exact(self, q: np.ndarray) -> bool:
+        """The contract's test: getClosestPoints at distance 0 against every obstacle body."""
+        self.robot.set(q)
+        return any(self.client.getClosestPoints(self.robot.body, b, 0.0) for b in self.obstacle_bodies)
+
+    def motion_free(self, q0: np.ndarray, q1: np.ndarray, resolution: float = MOTION_RESOLUTION,
+                    margin: float = 0.0) -> bool:
+        """Is the straight joint-space segment q0 -> q1 collision-free at <= `resolution` rad steps?
+        q0 itself is not checked (it is where the robot already is)."""
+        for q in interpolate(q0, q1, resolution)[1:]:
+            if self.in_collision(q, margin):
+                return False
+        return True
+
+    def is_cutting_pose(self, q: np.ndarray, delta: float = CUT_DELTA, epsilon: float = CUT_EPSILON) -> bool:
+        pose = self.fk(q)
+        return (float(np.linalg.norm(pose.position - self.scene.k)) <= delta
+                and abs(float(np.dot(pose.z, self.scene.v_b1))) <= epsilon)
+
+    # -- virtual execution ------------------------------------------------------------------------
+    def execute(self, q: np.ndarray, dp: np.ndarray, q_target: np.ndarray, lam: float, gamma: float,
+                margin: float = 0.0) -> Execution:
+        """Virtually execute a = (dp, q_target) from configuration q (world frame).
+
+        p' = p + lam * dp; q' = SLERP(q_tool, q_target, gamma); then IK seeded at q, and the joint
+        segment q -> q' checked for collision (method decisions §6).
+        """
+        q = np.asarray(q, float)
+        pose = self.fk(q)
+        target = Pose(pose.position + lam * np.asarray(dp, float), slerp(pose.quaternion, q_target, gamma))
+        sol = self.ik(target.position, target.quaternion, seed=q)
+        if not sol.success:
+            return Execution(ExecStatus.invalid_ik, q, target)
+        if not self.motion_free(q, sol.q, margin=margin):
+            return Execution(ExecStatus.collision, q, target)
+        return Execution(ExecStatus.valid, sol.q, self.fk(sol.q))
+
+
+def interpolate(q0: np.ndarray, q1: np.ndarray, resolution: float = MOTION_RESOLUTION) -> np.ndarray:
+    """Configurations from q0 to q1 inclusive with no joint moving more than `resolution` between
+    neighbours. (7,), (7,) -> (n+1, 7)."""
+    q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
+    n = max(1, int(math.ceil(float(np.max(np.abs(q1 - q0))) / resolution - 1e-12)))
+    t = np.linspace(0.0, 1.0, n + 1)[:, None]
+    return q0 + t * (q1 - q0)

@@ -13,14 +13,19 @@ from service.store.models import Base
 
 config = context.config
 
-if config.config_file_name is not None:
+# A program that drives Alembic with alembic.ini (tests, the CLI) keeps its own logging by setting this false.
+if config.config_file_name is not None and config.attributes.get("configure_logger", True):
     fileConfig(config.config_file_name, disable_existing_loggers=False)
 
 target_metadata = Base.metadata
 
 
 def _url() -> str:
-    url = config.attributes.get("url") or os.environ.get("DATABASE_URL") or config.get_main_option("sqlalchemy.url")
+    url = (
+        config.attributes.get("url")
+        or os.environ.get("DATABASE_URL")
+        or config.get_main_option("sqlalchemy.url")
+    )
     if not url:
         raise RuntimeError("no database URL: set DATABASE_URL or sqlalchemy.url in alembic.ini")
     return url
@@ -37,7 +42,8 @@ def run_migrations_offline() -> None:
 
 
 def run_migrations_online() -> None:
-    # A plain engine: the service's engine turns SQLite foreign keys on, which batch table rebuilds must not see.
+    # A plain engine: the service's engine turns SQLite foreign keys on, and batch table rebuilds
+    # (drop and re-create a referenced table) must run without them.
     engine = create_engine(_url(), poolclass=pool.NullPool)
     try:
         with engine.connect() as connection:

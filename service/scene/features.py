@@ -1,9 +1,70 @@
-"""Scene features of the paper's §2 and §3.1.3 (pure geometry over NumPy; no simulator)."""
+"""Scene features of the paper's §2 and §3.1.3 (pure geometry over NumPy; no simulator).
+
+What is computed, for a scene with operation point k and target frame T_k (`service.scene.frames`):
+
+- **p_obs** (§2, "p_obs = V_obs / V_Z"): the share of the cube Z (side `R_CUBE`, centred at k, axes = T_k
+  axes) occupied by the union of the obstacles and the main branch (the fruit and the target branch are
+  not obstacles). Estimated by deterministic sampling: the cube is cut into `N_VOXEL`^3 equal voxels and a
+  voxel counts as occupied when its centre lies inside any obstacle. Each obstacle is only tested on the
+  voxels inside its axis-aligned (T_k) bounding box, so hundreds of obstacles stay cheap.
+- **M_grid** (§2): Z0 is the robot-facing half of Z (T_k x >= 0; T_k x points toward the robot base).
+  From its outer face (x = +R_CUBE/2) an `M_GRID` x `M_GRID` array of parallel rays is emitted along -x,
+  one through the centre of each face cell (rows = T_k z from -r/2 to +r/2, columns = T_k y from -r/2
+  to +r/2). A ray marks its cell when it meets an obstacle within distance `R0` of the face, i.e. when the
+  segment x in [r/2 - R0, r/2] intersects the obstacle. Intersections are **analytic** (exact): sphere =
+  point-to-segment distance <= radius, capsule = segment-to-segment distance <= radius, box = slab test in
+  the box frame. Obstacles are not clipped to the cube's y/z extent: a ray only exists inside the face.
+- **d_ave** (§2): mean Manhattan distance, in cells, from k's cell (the grid centre; `M_GRID` is odd) to
+  the marked cells; `inf` when no cell is marked.
+- **Hu moments** (§3.1.3) of M_grid: `cv2.moments(grid, binaryImage=True)` then `cv2.HuMoments`, log-scaled
+  as `-sign(h) * log10(|h| + HU_EPS)`. `HU_EPS` = 1e-12 keeps an empty grid (all moments 0 -> all 0) and
+  vanishing moments finite and bounded by 12 in magnitude; moments below ~1e-12 are noise for a
+  31 x 31 binary grid anyway.
+- **Complexity rule** (§2): complex iff `p_obs > P_THRESHOLD and d_ave < GAMMA_THRESHOLD`.
+
+Constants (chosen against the procedural generator `service.dataset.generator`, whose simple regime keeps
+clutter >= 0.1 m from k and whose complex regime packs clutter within a few cm of k; see `pickbrain scenes
+stats` for the resulting per-split distributions):
+
+- `R_CUBE` = 0.15 m: large enough to hold the hand's final approach (the Panda hand is ~0.2 m wide,
+  fingers ~5 cm) and a truss of neighbouring fruits, small enough that thin leaves and twigs near k still
+  register in p_obs (a 2 mm-thick 6 x 4 cm leaf is ~0.14 % of Z; a 2.5 cm-radius fruit ~1.9 %).
+- `M_GRID` = 31 (cell 4.8 mm, about a twig's diameter; odd so that k has a cell), `R0` = R_CUBE/2 (rays
+  cross the whole of Z0 up to k's plane), `N_VOXEL` = 100 (1.5 mm voxels).
+- `P_THRESHOLD` and `GAMMA_THRESHOLD`: see their definitions below.
+"""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
+
+from service.scene.frames import TargetFrame, scene_frame
+from service.scene.geometry import quat_to_matrix
+
+R_CUBE = 0.15
+"""Side (m) of the cube Z centred at k."""
+M_GRID = 31
+"""Rays (and grid cells) per side of M_grid; odd so that k's cell is the grid centre."""
+R0 = R_CUBE / 2
+"""Ray length (m) from Z0's outer face: R_CUBE/2 reaches k's plane, so rays cover all of Z0."""
+N_VOXEL = 100
+"""Voxels per side of Z used to estimate p_obs."""
+P_THRESHOLD = 0.035
+"""p: a complex scene's obstacles fill more than 3.5 % of Z. The main branch alone (r 1-2 cm, crossing Z)
+fills ~1.5-5.5 %, so p_obs by itself does not separate the regimes (simple scenes reach 0.053); it
+guards the rule against a few stray cells in front of k. On a probe batch (seed 1, 25 scenes per
+regime, not the checked-in split) complex scenes had p_obs 0.044-0.18 (5th percentile 0.049)."""
+GAMMA_THRESHOLD = 14.8
+"""gamma (cells): complex iff the robot-side obstacle cells average less than 14.8 cells (~7.2 cm,
+Manhattan) from k. Cells spread uniformly over the 31 x 31 grid average 15.5. In simple scenes the only
+cells are the main branch's intrusion into Z0 (top rows, above k) and far clutter in the corners; on the
+probe batch they averaged 15.4-18.3 (or none: inf) against 11.1-14.3 for complex scenes, and gamma is
+the midpoint of that gap."""
+HU_EPS = 1e-12
+"""Additive epsilon of the log-scaled Hu moments (see the module docstring)."""
 
 
 @dataclass(frozen=True)
@@ -22,3 +83,254 @@ class SceneFeatures:
     """(3,) unit direction of the main branch, world frame."""
     is_complex: bool
     """The complexity rule p_obs > p and d_ave < gamma."""
+
+    def to_dict(self, grid: bool = True) -> dict:
+        """JSON-ready dict (d_ave inf becomes null)."""
+        out = {
+            "p_obs": float(self.p_obs),
+            "d_ave": None if math.isinf(self.d_ave) else float(self.d_ave),
+            "hu": [float(h) for h in self.hu],
+            "v_b1": [float(v) for v in self.v_b1],
+            "v_b2": [float(v) for v in self.v_b2],
+            "is_complex": bool(self.is_complex),
+            "obstacle_cells": int(self.grid.sum()),
+        }
+        if grid:
+            out["grid"] = self.grid.astype(int).tolist()
+        return out
+
+
+# -- primitives ---------------------------------------------------------------------------------------
+# A primitive is a tuple: ("sphere", c, r) | ("capsule", a, b, r) | ("box", c, half_extents, R)
+# with R the (3, 3) box rotation (columns = box axes), all in one frame.
+
+def _primitives_world(scene) -> list[tuple]:
+    """The scene's obstacles plus the main branch, world frame (fruit and target branch excluded)."""
+    mb = scene.main_branch
+    prims: list[tuple] = [("capsule", np.asarray(mb.a, float), np.asarray(mb.b, float), float(mb.radius))]
+    for ob in scene.obstacles:
+        if ob.kind == "sphere":
+            prims.append(("sphere", np.asarray(ob.center, float), float(ob.radius)))
+        elif ob.kind == "capsule":
+            prims.append(("capsule", np.asarray(ob.a, float), np.asarray(ob.b, float), float(ob.radius)))
+        else:
+            prims.append(("box", np.asarray(ob.center, float), np.asarray(ob.half_extents, float),
+                          quat_to_matrix(np.asarray(ob.quaternion, float))))
+    return prims
+
+
+def _to_local(prims: list[tuple], frame: TargetFrame) -> list[tuple]:
+    out = []
+    for p in prims:
+        if p[0] == "sphere":
+            out.append(("sphere", frame.point_to_local(p[1]), p[2]))
+        elif p[0] == "capsule":
+            out.append(("capsule", frame.point_to_local(p[1]), frame.point_to_local(p[2]), p[3]))
+        else:
+            out.append(("box", frame.point_to_local(p[1]), p[2], frame.rotation.T @ p[3]))
+    return out
+
+
+def points_in_sphere(points: np.ndarray, center, radius: float) -> np.ndarray:
+    """(N, 3) points -> (N,) bool: inside the closed ball."""
+    d = np.asarray(points, float) - np.asarray(center, float)
+    return np.einsum("ij,ij->i", d, d) <= radius * radius
+
+
+def points_in_capsule(points: np.ndarray, a, b, radius: float) -> np.ndarray:
+    """(N, 3) points -> (N,) bool: within `radius` of the segment a-b."""
+    p = np.asarray(points, float)
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    e = b - a
+    ee = float(e @ e)
+    t = np.clip(((p - a) @ e) / ee, 0.0, 1.0) if ee > 0 else np.zeros(len(p))
+    d = p - (a + t[:, None] * e)
+    return np.einsum("ij,ij->i", d, d) <= radius * radius
+
+
+def points_in_box(points: np.ndarray, center, half_extents, rotation) -> np.ndarray:
+    """(N, 3) points -> (N,) bool: inside the oriented box. `rotation` is a (3, 3) matrix whose columns
+    are the box axes, or a scalar-last quaternion (4,)."""
+    rot = np.asarray(rotation, float)
+    if rot.shape == (4,):
+        rot = quat_to_matrix(rot)
+    local = (np.asarray(points, float) - np.asarray(center, float)) @ rot
+    return np.all(np.abs(local) <= np.asarray(half_extents, float), axis=1)
+
+
+def _prim_contains(points: np.ndarray, prim: tuple) -> np.ndarray:
+    if prim[0] == "sphere":
+        return points_in_sphere(points, prim[1], prim[2])
+    if prim[0] == "capsule":
+        return points_in_capsule(points, prim[1], prim[2], prim[3])
+    return points_in_box(points, prim[1], prim[2], prim[3])
+
+
+def _prim_aabb(prim: tuple) -> tuple[np.ndarray, np.ndarray]:
+    if prim[0] == "sphere":
+        return prim[1] - prim[2], prim[1] + prim[2]
+    if prim[0] == "capsule":
+        return np.minimum(prim[1], prim[2]) - prim[3], np.maximum(prim[1], prim[2]) + prim[3]
+    ext = np.abs(prim[3]) @ prim[2]
+    return prim[1] - ext, prim[1] + ext
+
+
+def occupied(points: np.ndarray, scene) -> np.ndarray:
+    """(N, 3) world points -> (N,) bool: inside any obstacle or the main branch (fruit and target branch
+    are not obstacles)."""
+    points = np.asarray(points, float).reshape(-1, 3)
+    mask = np.zeros(len(points), bool)
+    for prim in _primitives_world(scene):
+        mask |= _prim_contains(points, prim)
+    return mask
+
+
+# -- p_obs --------------------------------------------------------------------------------------------
+
+def _block_contains(prim: tuple, xs: np.ndarray, ys: np.ndarray, zs: np.ndarray) -> np.ndarray:
+    """Occupancy of the voxel-centre block xs x ys x zs, (nx, ny, nz) bool. The same tests as the
+    `points_in_*` functions, written with separable broadcasting so no point array is built."""
+    if prim[0] == "sphere":
+        c, r = prim[1], prim[2]
+        d2 = ((xs - c[0]) ** 2)[:, None, None] + ((ys - c[1]) ** 2)[None, :, None] + ((zs - c[2]) ** 2)[None, None, :]
+        return d2 <= r * r
+    if prim[0] == "capsule":
+        a, b, r = prim[1], prim[2], prim[3]
+        e = b - a
+        ee = float(e @ e)
+        X, Y, Z = xs - a[0], ys - a[1], zs - a[2]
+        proj = (X * e[0])[:, None, None] + (Y * e[1])[None, :, None] + (Z * e[2])[None, None, :]
+        w2 = (X * X)[:, None, None] + (Y * Y)[None, :, None] + (Z * Z)[None, None, :]
+        t = np.clip(proj / ee, 0.0, 1.0)
+        return w2 - 2.0 * t * proj + t * t * ee <= r * r
+    c, h, rot = prim[1], prim[2], prim[3]
+    X, Y, Z = xs - c[0], ys - c[1], zs - c[2]
+    inside = np.ones((len(xs), len(ys), len(zs)), bool)
+    for i in range(3):
+        li = (X * rot[0, i])[:, None, None] + (Y * rot[1, i])[None, :, None] + (Z * rot[2, i])[None, None, :]
+        inside &= np.abs(li) <= h[i]
+    return inside
+
+
+def obstacle_ratio(scene, r: float = R_CUBE, n: int = N_VOXEL) -> float:
+    """V_obs / V_Z: occupied share of the cube of side r centred at k (T_k axes), from n^3 voxel centres."""
+    frame = scene_frame(scene)
+    prims = _to_local(_primitives_world(scene), frame)
+    s = r / n
+    centres = -r / 2 + (np.arange(n) + 0.5) * s
+    occ = np.zeros((n, n, n), bool)
+    for prim in prims:
+        lo, hi = _prim_aabb(prim)
+        i0 = np.maximum(np.ceil((lo + r / 2) / s - 0.5).astype(int), 0)
+        i1 = np.minimum(np.floor((hi + r / 2) / s - 0.5).astype(int), n - 1)
+        if np.any(i1 < i0):
+            continue
+        sl = tuple(slice(i0[a], i1[a] + 1) for a in range(3))
+        occ[sl] |= _block_contains(prim, centres[sl[0]], centres[sl[1]], centres[sl[2]])
+    return float(occ.mean())
+
+
+# -- ray grid -----------------------------------------------------------------------------------------
+
+def _segment_segment_dist2(p0: np.ndarray, d1: np.ndarray, q0: np.ndarray, d2: np.ndarray) -> np.ndarray:
+    """Squared distance between segments p0 + s d1 and q0 + t d2 (s, t in [0, 1]), broadcast over leading
+    axes (Ericson, Real-Time Collision Detection §5.1.9)."""
+    r = p0 - q0
+    a = np.sum(d1 * d1, -1)
+    e = np.sum(d2 * d2, -1)
+    f = np.sum(d2 * r, -1)
+    c = np.sum(d1 * r, -1)
+    b = np.sum(d1 * d2, -1)
+    a, e, f, c, b = np.broadcast_arrays(a, e, f, c, b)
+    denom = a * e - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(denom > 1e-18 * np.maximum(a * e, 1e-30), np.clip((b * f - c * e) / denom, 0, 1), 0.0)
+        t = (b * s + f) / e
+        t_c = np.clip(t, 0.0, 1.0)
+        s = np.where(t < 0, np.clip(-c / a, 0, 1), np.where(t > 1, np.clip((b - c) / a, 0, 1), s))
+    t = t_c
+    diff = (p0 + s[..., None] * d1) - (q0 + t[..., None] * d2)
+    return np.sum(diff * diff, -1)
+
+
+def _ray_hits(origins: np.ndarray, direction: np.ndarray, prim: tuple) -> np.ndarray:
+    """(R, 3) segment starts, (3,) segment vector (start + s * direction, s in [0, 1]) -> (R,) bool."""
+    if prim[0] == "sphere":
+        c, rad = prim[1], prim[2]
+        dd = float(direction @ direction)
+        s = np.clip(((c - origins) @ direction) / dd, 0.0, 1.0)
+        diff = origins + s[:, None] * direction - c
+        return np.einsum("ij,ij->i", diff, diff) <= rad * rad
+    if prim[0] == "capsule":
+        a, b, rad = prim[1], prim[2], prim[3]
+        d2 = _segment_segment_dist2(origins, direction[None, :], a[None, :], (b - a)[None, :])
+        return d2 <= rad * rad
+    c, h, rot = prim[1], prim[2], prim[3]
+    o = (origins - c) @ rot
+    d = direction @ rot
+    t_lo = np.zeros(len(o))
+    t_hi = np.ones(len(o))
+    ok = np.ones(len(o), bool)
+    for i in range(3):
+        if abs(d[i]) < 1e-15:
+            ok &= np.abs(o[:, i]) <= h[i]
+            continue
+        t1 = (-h[i] - o[:, i]) / d[i]
+        t2 = (h[i] - o[:, i]) / d[i]
+        t_lo = np.maximum(t_lo, np.minimum(t1, t2))
+        t_hi = np.minimum(t_hi, np.maximum(t1, t2))
+    return ok & (t_lo <= t_hi)
+
+
+def ray_grid(scene, r: float = R_CUBE, m: int = M_GRID, r0: float = R0) -> np.ndarray:
+    """M_grid, (m, m) uint8: cell [i, j] (row i along T_k z, column j along T_k y, both from -r/2 to r/2)
+    is 1 when the ray through the cell centre from Z0's outer face x = r/2 along -x meets an obstacle
+    within r0 of the face."""
+    frame = scene_frame(scene)
+    prims = _to_local(_primitives_world(scene), frame)
+    c = -r / 2 + (np.arange(m) + 0.5) * r / m
+    zz, yy = np.meshgrid(c, c, indexing="ij")
+    origins = np.stack([np.full(zz.size, r / 2), yy.ravel(), zz.ravel()], axis=1)
+    direction = np.array([-r0, 0.0, 0.0])
+    x_lo, x_hi = r / 2 - r0, r / 2
+    hit = np.zeros(len(origins), bool)
+    for prim in prims:
+        lo, hi = _prim_aabb(prim)
+        if hi[0] < x_lo or lo[0] > x_hi or hi[1] < -r / 2 or lo[1] > r / 2 or hi[2] < -r / 2 or lo[2] > r / 2:
+            continue
+        sel = ((origins[:, 1] >= lo[1]) & (origins[:, 1] <= hi[1]) & (origins[:, 2] >= lo[2])
+               & (origins[:, 2] <= hi[2]) & ~hit)
+        if sel.any():
+            idx = np.flatnonzero(sel)
+            hit[idx] = _ray_hits(origins[idx], direction, prim)
+    return hit.reshape(m, m).astype(np.uint8)
+
+
+def mean_manhattan(grid: np.ndarray) -> float:
+    """d_ave: mean Manhattan distance (cells) from the grid centre to the marked cells; inf if none."""
+    grid = np.asarray(grid)
+    ii, jj = np.nonzero(grid)
+    if len(ii) == 0:
+        return math.inf
+    ci, cj = grid.shape[0] // 2, grid.shape[1] // 2
+    return float(np.mean(np.abs(ii - ci) + np.abs(jj - cj)))
+
+
+def hu_moments(grid: np.ndarray) -> np.ndarray:
+    """(7,) log-scaled Hu moments of a binary grid: -sign(h) * log10(|h| + HU_EPS)."""
+    m = cv2.moments(np.ascontiguousarray(np.asarray(grid), dtype=np.uint8), binaryImage=True)
+    h = cv2.HuMoments(m).ravel()
+    return -np.sign(h) * np.log10(np.abs(h) + HU_EPS)
+
+
+def complexity_rule(p_obs: float, d_ave: float, p: float = P_THRESHOLD, gamma: float = GAMMA_THRESHOLD) -> bool:
+    return bool(p_obs > p and d_ave < gamma)
+
+
+def compute_features(scene) -> SceneFeatures:
+    p_obs = obstacle_ratio(scene)
+    grid = ray_grid(scene)
+    d_ave = mean_manhattan(grid)
+    return SceneFeatures(p_obs=p_obs, grid=grid, d_ave=d_ave, hu=hu_moments(grid),
+                         v_b1=np.asarray(scene.v_b1, float), v_b2=np.asarray(scene.v_b2, float),
+                         is_complex=complexity_rule(p_obs, d_ave))

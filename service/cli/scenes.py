@@ -1,0 +1,164 @@
+"""`pickbrain scenes ...`: the procedural dataset.
+
+- `pickbrain scenes generate [--seed 0] [--out data/scenes] [--workers 2] [--split NAME ...]`: write the
+  paper's split (300 train / 100 experience / 100 test-simple / 100 test-complex) and its manifest,
+  with progress lines and a rejections report.
+- `pickbrain scenes features SCENE [--no-grid]`: the scene's features (p_obs, M_grid, d_ave, Hu
+  moments, branch directions, complexity rule) as JSON.
+- `pickbrain scenes stats [--dir data/scenes]`: a markdown table of per-split feature statistics and the
+  agreement between each split's generator regime and the complexity rule.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+
+def _generate(args) -> int:
+    from service.dataset.generator import SPLITS, generate_split
+
+    splits = args.split or None
+    if splits:
+        unknown = [s for s in splits if s not in SPLITS]
+        if unknown:
+            print(f"pickbrain scenes: unknown split(s) {unknown}; known: {list(SPLITS)}", file=sys.stderr)
+            return 2
+    t0 = time.monotonic()
+
+    def progress(line: str) -> None:
+        print(f"{time.monotonic() - t0:7.1f}s {line}", flush=True)
+
+    manifest = generate_split(args.seed, args.out, workers=args.workers, splits=splits, progress=progress)
+    wall = time.monotonic() - t0
+    print(f"wrote {manifest['total']} scenes to {args.out} in {wall:.1f} s (seed {args.seed})")
+    print("rejections (whole-scene regenerations):")
+    for name, st in manifest["splits"].items():
+        print(f"  {name:13s} {st['regime']:8s} {st['count']:4d} scenes  {st['rejected']:4d} rejected "
+              f"(max {st['max_rejected_per_scene']} for one scene)  mean {st['mean_obstacles']} obstacles")
+    print(f"  total {manifest['rejected']} rejected")
+    return 0
+
+
+def _features(args) -> int:
+    from service.scene.features import compute_features
+    from service.scene.models import load_scene
+
+    try:
+        scene = load_scene(args.scene)
+    except OSError as e:
+        print(f"pickbrain scenes: {args.scene}: cannot read ({e.strerror})", file=sys.stderr)
+        return 2
+    except ValueError as e:
+        print(f"pickbrain scenes: {args.scene}: not a scene: {e}", file=sys.stderr)
+        return 2
+    out = {"scene_id": scene.id, **compute_features(scene).to_dict(grid=not args.no_grid)}
+    print(json.dumps(out))
+    return 0
+
+
+def split_statistics(directory: str | Path) -> list[dict]:
+    """Per-split feature statistics of the scenes under `directory/<split>/`."""
+    import numpy as np
+
+    from service.dataset.generator import SPLITS
+    from service.scene.features import compute_features
+    from service.scene.models import load_scene
+
+    root = Path(directory)
+    names = [s for s in SPLITS if (root / s).is_dir()]
+    names += sorted(p.name for p in root.iterdir() if p.is_dir() and p.name not in SPLITS) if root.is_dir() else []
+    rows = []
+    for name in names:
+        files = sorted((root / name).glob("*.json"))
+        if not files:
+            continue
+        p, d, n, rule, regimes = [], [], [], [], []
+        for f in files:
+            scene = load_scene(str(f))
+            feat = compute_features(scene)
+            p.append(feat.p_obs)
+            d.append(feat.d_ave)
+            n.append(len(scene.obstacles))
+            rule.append(feat.is_complex)
+            gen = getattr(scene, "generator", None) or {}
+            regimes.append(gen.get("regime") or (SPLITS[name][0].value if name in SPLITS else None))
+        p, d, n, rule = map(np.asarray, (p, d, n, rule))
+        finite = d[np.isfinite(d)]
+        labelled = [r for r in regimes if r is not None]
+        agree = (sum((r == "complex") == bool(c) for r, c in zip(regimes, rule) if r is not None) / len(labelled)
+                 if labelled else math.nan)
+        rows.append({
+            "split": name, "scenes": len(files), "regime": labelled[0] if labelled and len(set(labelled)) == 1 else "mixed",
+            "p_obs_mean": float(p.mean()), "p_obs_sd": float(p.std()), "p_obs_min": float(p.min()), "p_obs_max": float(p.max()),
+            "d_ave_median": float(np.median(finite)) if len(finite) else math.inf,
+            "d_ave_min": float(finite.min()) if len(finite) else math.inf,
+            "d_ave_max": float(finite.max()) if len(finite) else math.inf,
+            "d_ave_inf": int((~np.isfinite(d)).sum()),
+            "obstacles_mean": float(n.mean()), "obstacles_min": int(n.min()), "obstacles_max": int(n.max()),
+            "rule_complex": float(rule.mean()), "agreement": agree, "agree_count": round(agree * len(labelled)) if labelled else 0,
+        })
+    return rows
+
+
+def stats_markdown(rows: list[dict]) -> str:
+    from service.scene.features import GAMMA_THRESHOLD, M_GRID, P_THRESHOLD, R0, R_CUBE
+
+    def f(x, nd=1):
+        return "inf" if math.isinf(x) else f"{x:.{nd}f}"
+
+    lines = [
+        f"Features: cube r = {R_CUBE} m, {M_GRID} x {M_GRID} rays, r0 = {R0} m; rule p_obs > {P_THRESHOLD} "
+        f"and d_ave < {GAMMA_THRESHOLD} cells.",
+        "",
+        "| split | regime | scenes | p_obs mean ± sd [min, max] | d_ave median [min, max] (cells) | d_ave = inf | obstacles mean [min, max] | rule: complex | agreement with regime |",
+        "|---|---|---:|---|---|---:|---|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['split']} | {r['regime']} | {r['scenes']} | {r['p_obs_mean']:.3f} ± {r['p_obs_sd']:.3f} "
+            f"[{r['p_obs_min']:.3f}, {r['p_obs_max']:.3f}] | {f(r['d_ave_median'])} [{f(r['d_ave_min'])}, "
+            f"{f(r['d_ave_max'])}] | {r['d_ave_inf']} | {r['obstacles_mean']:.1f} [{r['obstacles_min']}, "
+            f"{r['obstacles_max']}] | {100 * r['rule_complex']:.1f} % | {100 * r['agreement']:.1f} % |")
+    total = sum(r["scenes"] for r in rows)
+    agree = sum(r["agree_count"] for r in rows)
+    if total:
+        lines += ["", f"Overall agreement between generator regime and complexity rule: {agree}/{total} "
+                      f"({100 * agree / total:.1f} %)."]
+    return "\n".join(lines)
+
+
+def _stats(args) -> int:
+    root = Path(args.dir)
+    if not root.is_dir():
+        print(f"pickbrain scenes: {root}: no such directory", file=sys.stderr)
+        return 2
+    rows = split_statistics(root)
+    if not rows:
+        print(f"pickbrain scenes: no scenes under {root}", file=sys.stderr)
+        return 1
+    print(stats_markdown(rows))
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("scenes", help="generate the procedural scene split, print features and statistics")
+    ss = p.add_subparsers(dest="scenes_command", required=True)
+
+    g = ss.add_parser("generate", help="write the paper's split (400 simple + 200 complex scenes)")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--out", default="data/scenes")
+    g.add_argument("--workers", type=int, default=2)
+    g.add_argument("--split", action="append", help="only this split (repeatable); default all four")
+    g.set_defaults(func=_generate)
+
+    f = ss.add_parser("features", help="print a scene's features as JSON")
+    f.add_argument("scene")
+    f.add_argument("--no-grid", action="store_true", help="leave M_grid out")
+    f.set_defaults(func=_features)
+
+    s = ss.add_parser("stats", help="markdown table of per-split feature statistics")
+    s.add_argument("--dir", default="data/scenes")
+    s.set_defaults(func=_stats)

@@ -10,10 +10,10 @@ from PIL import Image, ImageDraw
 from service.scene.models import Scene
 from service.sim.world import World, interpolate
 
-VIEWS = (
-    {"yaw": 50.0, "pitch": -25.0, "distance": 1.1},   # over the robot's shoulder
-    {"yaw": 140.0, "pitch": -15.0, "distance": 0.4},  # close-up of the operation point from the side
-)
+WIDE_VIEW = {"yaw": 50.0, "pitch": -25.0, "distance": 1.1}
+"""Over the robot's shoulder, looking between the base and k."""
+CLOSE_UP_ANGLE = np.deg2rad(60.0)
+"""The close-up looks at k from the robot's side, turned this far about z so the arm does not hide k."""
 
 
 def _project(points: np.ndarray, view: np.ndarray, proj: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -22,6 +22,19 @@ def _project(points: np.ndarray, view: np.ndarray, proj: np.ndarray, w: int, h: 
     clip = hom @ view @ proj
     ndc = clip[:, :3] / clip[:, 3:4]
     return np.c_[(ndc[:, 0] + 1) * 0.5 * w, (1 - ndc[:, 1]) * 0.5 * h]
+
+
+def _wide_view(c, scene: Scene):
+    v = WIDE_VIEW
+    return c.computeViewMatrixFromYawPitchRoll(list(0.6 * scene.k), v["distance"], v["yaw"], v["pitch"], 0, 2)
+
+
+def _close_up_view(c, scene: Scene):
+    toward_robot = -scene.k[:2] / max(np.linalg.norm(scene.k[:2]), 1e-6)
+    cs, sn = np.cos(CLOSE_UP_ANGLE), np.sin(CLOSE_UP_ANGLE)
+    side = np.array([cs * toward_robot[0] - sn * toward_robot[1], sn * toward_robot[0] + cs * toward_robot[1]])
+    eye = scene.k + np.r_[0.3 * side, 0.12]
+    return c.computeViewMatrix(list(eye), list(scene.k), [0, 0, 1])
 
 
 def render_png(scene: Scene, joint_path: list[list[float]] | None = None, width: int = 640,
@@ -39,10 +52,7 @@ def render_png(scene: Scene, joint_path: list[list[float]] | None = None, width:
             tool.append(world.fk(joint_path[-1]).position)
         world.robot.set(np.asarray(q_show, float))
         panels = []
-        for i, v in enumerate(VIEWS):
-            # The wide view looks between the robot base and k; the close-up looks at k.
-            target = scene.k if i == 1 else 0.6 * scene.k
-            view = c.computeViewMatrixFromYawPitchRoll(list(target), v["distance"], v["yaw"], v["pitch"], 0, 2)
+        for view in (_wide_view(c, scene), _close_up_view(c, scene)):
             proj = c.computeProjectionMatrixFOV(60, width / height, 0.02, 5.0)
             _, _, rgb, _, _ = c.getCameraImage(width, height, view, proj, renderer=pybullet.ER_TINY_RENDERER)
             img = Image.fromarray(np.reshape(np.asarray(rgb, np.uint8), (height, width, 4))[:, :, :3])

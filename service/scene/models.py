@@ -10,7 +10,7 @@ import math
 from typing import Annotated, Any, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from service.scene.robots import ROBOTS
 
@@ -129,16 +129,19 @@ class Scene(BaseModel):
             raise ValueError(f"unknown robot {v!r}; known: {sorted(ROBOTS)}")
         return v
 
-    @model_validator(mode="after")
-    def _start_within_limits(self) -> "Scene":
-        spec = ROBOTS[self.robot]
-        q = self.start_joints
+    @field_validator("start_joints")
+    @classmethod
+    def _start_within_limits(cls, q: list[float], info: ValidationInfo) -> list[float]:
+        # `robot` is declared first, so it is validated (or missing, if it was bad) by now.
+        if "robot" not in info.data:
+            return q
+        spec = ROBOTS[info.data["robot"]]
         if len(q) != spec.dof:
             raise ValueError(f"start_joints: expected {spec.dof} joint angles for {spec.name}, got {len(q)}")
         for i, (v, lo, hi) in enumerate(zip(q, spec.lower, spec.upper)):
             if not lo <= v <= hi:
                 raise ValueError(f"start_joints[{i}]={v} outside joint limits [{lo}, {hi}]")
-        return self
+        return q
 
     @property
     def k(self) -> np.ndarray:

@@ -1,0 +1,124 @@
+"""Prometheus metrics of one app (its own registry, so several apps can live in one process) and the ASGI
+middleware that counts and times every request by route template (from arrival to the last byte of the
+response), stamps its arrival time (`request.state.t0`, the start of every budget) and gives it an
+`x-request-id`."""
+from __future__ import annotations
+
+import time
+import uuid
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client.exposition import CONTENT_TYPE_LATEST
+
+LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0, 5.0, 10.0, 30.0)
+
+
+class Metrics:
+    content_type = CONTENT_TYPE_LATEST
+
+    def __init__(self) -> None:
+        r = self.registry = CollectorRegistry()
+        self.requests = Counter("pickbrain_http_requests_total", "HTTP requests by route and status",
+                                ["method", "route", "status"], registry=r)
+        self.latency = Histogram("pickbrain_http_request_duration_seconds", "HTTP request latency by route",
+                                 ["method", "route"], buckets=LATENCY_BUCKETS, registry=r)
+        self.plans = Counter("pickbrain_plans_total", "Plans by planner and outcome ('success' or the failure)",
+                             ["planner", "outcome"], registry=r)
+        self.plan_seconds = Histogram("pickbrain_plan_duration_seconds", "Wall time of plans by planner",
+                                      ["planner"], buckets=LATENCY_BUCKETS, registry=r)
+        self.steps = Counter("pickbrain_steps_total", "Steps by planner and source", ["planner", "source"],
+                             registry=r)
+        self.rejected = Counter("pickbrain_queue_rejections_total", "Requests refused with 503 (queue full)",
+                                registry=r)
+        self.deadline_misses = Counter("pickbrain_worker_deadline_misses_total",
+                                       "Calls answered without the worker's result (wall time enforced)",
+                                       ["route"], registry=r)
+        self.in_flight = Gauge("pickbrain_pool_in_flight", "Calls running or waiting for a worker", registry=r)
+        self.jobs = Counter("pickbrain_jobs_total", "Background jobs by kind and final status",
+                            ["kind", "status"], registry=r)
+
+    def bind_pool(self, pool) -> None:
+        self.in_flight.set_function(lambda: pool.in_flight)
+
+    def latest(self) -> bytes:
+        return generate_latest(self.registry)
+
+
+class MetricsMiddleware:
+    """Pure ASGI (no response buffering): counts, times and tags every HTTP request."""
+
+    def __init__(self, app, metrics: Metrics):
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        t0 = time.monotonic()
+        scope.setdefault("state", {})["t0"] = t0
+        request_id = uuid.uuid4().hex
+        status = [500]
+        sent = [None]
+
+        async def send_wrapper(message):
+            if message["type"] == "http.response.start":
+                status[0] = message["status"]
+                message.setdefault("headers", [])
+                message["headers"] = list(message["headers"]) + [(b"x-request-id", request_id.encode())]
+            await send(message)
+            if message["type"] == "http.response.body" and not message.get("more_body", False):
+                sent[0] = time.monotonic()  # latency ends here, before any background task
+
+        try:
+            await self.app(scope, receive, send_wrapper)
+        finally:
+            route = scope.get("route")
+            path = getattr(route, "path", None) or "unmatched"
+            method = scope.get("method", "")
+            self.metrics.requests.labels(method, path, str(status[0])).inc()
+            self.metrics.latency.labels(method, path).observe((sent[0] or time.monotonic()) - t0)
+
+
+class BodyLimitMiddleware:
+    """413 for a request body over `limit` bytes (declared length or counted while streaming)."""
+
+    def __init__(self, app, limit: int):
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        for name, value in scope.get("headers", []):
+            if name == b"content-length" and value.isdigit() and int(value) > self.limit:
+                return await _too_large(send, self.limit)
+        seen = [0]
+        started = [False]
+
+        async def limited_receive():
+            message = await receive()
+            if message["type"] == "http.request":
+                seen[0] += len(message.get("body", b""))
+                if seen[0] > self.limit:
+                    raise _TooLarge()
+            return message
+
+        async def tracking_send(message):
+            if message["type"] == "http.response.start":
+                started[0] = True
+            await send(message)
+
+        try:
+            await self.app(scope, limited_receive, tracking_send)
+        except _TooLarge:
+            if not started[0]:
+                await _too_large(send, self.limit)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+async def _too_large(send, limit: int) -> None:
+    body = f'{{"detail":"request body larger than {limit} bytes"}}'.encode()
+    await send({"type": "http.response.start", "status": 413,
+                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+    await send({"type": "http.response.body", "body": body})

@@ -1,0 +1,208 @@
+"""Request and response bodies of the HTTP surface (`shared/contract/README.md`).
+
+Scenes and plan results are the contract's own models (`service.scene.models`); the rest is defined here.
+Unknown request fields are ignored (the contract may be extended with optional fields), numbers must be
+finite, and every validation error names its field (FastAPI's 422 with `loc`).
+"""
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from service.planning.planners import planner_names
+from service.scene.models import Scene
+
+# The contract's success thresholds (shared/contract/README.md; service.sim.world has the same values, which
+# tests/test_api.py checks). Defined here so that the API process never imports the simulator.
+CUT_DELTA = 0.02
+CUT_EPSILON = 0.15
+
+ID_PATTERN = r"^[A-Za-z0-9._-]{1,64}$"
+MAX_WAYPOINTS = 10_000
+
+
+class _In(BaseModel):
+    model_config = ConfigDict(extra="ignore", allow_inf_nan=False)
+
+
+class _Out(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+def _known_planner(v: str) -> str:
+    known = planner_names()
+    if v not in known:
+        raise ValueError(f"unknown planner {v!r}; known: {', '.join(known)}")
+    return v
+
+
+class PlanRequest(_In):
+    scene: Scene
+    planner: str = Field("augment", description="augment, original, ompl:rrtconnect, ompl:rrtstar, ompl:bitstar "
+                                                "or ompl:aorrtc")
+    budget_s: float = Field(2.0, gt=0, description="Hard wall-time limit of the request, queueing included.")
+    seed: int = 0
+    delta: float = Field(CUT_DELTA, gt=0, le=CUT_DELTA,
+                         description="Distance (m) from the operation point a success needs; stricter only.")
+    epsilon: float = Field(CUT_EPSILON, gt=0, le=CUT_EPSILON,
+                           description="Largest |z_tool . v_b1| of a success; stricter only.")
+
+    _planner = field_validator("planner")(_known_planner)
+
+
+class StepRequest(_In):
+    scene: Scene | None = None
+    scene_id: str | None = Field(None, description="Content id from POST /v1/scenes (instead of `scene`).")
+    joints: list[float] = Field(description="Where the robot is now.")
+    planner: str = "augment"
+    seed: int | None = None
+    last_status: Literal["valid", "collision", "invalid_ik"] | None = Field(
+        None, description="Extension: the `status` of the previous step's answer. After a rejected move the policy "
+                          "samples its action (seeded by `seed`) instead of repeating the deterministic one, as "
+                          "in a plan's rollout; the observation's collision flag is set after a collision.")
+
+    _planner = field_validator("planner")(_known_planner)
+
+
+class Action(_Out):
+    dp: list[float] = Field(description="Tool displacement in metres, world frame.")
+    q: list[float] = Field(description="Target tool orientation [x, y, z, w], world frame.")
+
+
+class StepResponse(_Out):
+    joints: list[float]
+    tool_pose: list[float]
+    action: Action
+    source: Literal["policy", "experience", "fusion"]
+    rejections: int = 0
+    in_risk_cell: bool = False
+    done: bool = False
+    success: bool = False
+    status: Literal["valid", "collision", "invalid_ik"] = Field(
+        description="Extension: how the move was judged; on a rejection `joints` are the given ones.")
+    timing: dict[str, float] = Field(default_factory=dict)
+
+
+class RetrieveRequest(_In):
+    scene: Scene
+    k: int = Field(1, ge=1)
+
+
+class Match(_Out):
+    id: str
+    scene_id: str | None = Field(description="The scene the experience was built from.")
+    similarity: float
+
+
+class RetrieveResponse(_Out):
+    matches: list[Match]
+    timing: dict[str, float] = Field(default_factory=dict)
+
+
+class SceneRef(_Out):
+    scene_id: str
+
+
+class RenderPlan(BaseModel):
+    """A plan result, or anything with its `joint_path`."""
+
+    model_config = ConfigDict(extra="ignore", allow_inf_nan=False)
+    joint_path: list[list[float]] = Field(default_factory=list, max_length=MAX_WAYPOINTS)
+
+
+class RenderRequest(_In):
+    scene: Scene
+    plan: RenderPlan | None = None
+    width: int = Field(640, ge=64, le=1920)
+    height: int = Field(480, ge=64, le=1440)
+
+
+class BuildRequest(_In):
+    scene: Scene
+    seed: int = 0
+    params: dict[str, Any] = Field(default_factory=dict,
+                                   description="Exploration parameters (service.experience.explore.ExploreParams).")
+    experience_id: str | None = Field(None, pattern=ID_PATTERN, description="Default: exp-<scene id>.")
+
+
+class ExperienceDocument(BaseModel):
+    """A `pickbrain.experience/1` document (service.experience.experience); validated in full on upload."""
+
+    model_config = ConfigDict(extra="allow")
+    format: str
+    id: str
+    robot: str
+    source_scene_id: str
+    features: dict[str, Any]
+    cells: list[dict[str, Any]]
+
+
+class ExperienceSummary(_Out):
+    id: str
+    robot: str
+    format: str
+    version: int
+    source_scene_id: str
+    p_obs: float
+    d_ave: float | None
+    is_complex: bool
+    created_at: datetime
+
+
+class ExperiencePage(_Out):
+    items: list[ExperienceSummary]
+    total: int
+    limit: int
+    offset: int
+
+
+class Job(_Out):
+    id: str
+    kind: str
+    status: Literal["queued", "running", "done", "failed"]
+    progress: float
+    message: str
+    result: dict[str, Any] | None
+    created_at: datetime
+    updated_at: datetime
+
+
+class PlanRecord(_Out):
+    id: str
+    scene_id: str
+    robot: str
+    planner: str
+    outcome: str = Field(description="'success' or the failure.")
+    success: bool
+    failure: str | None
+    experience_id: str | None
+    similarity: float | None
+    path_length_m: float | None
+    planning_time_s: float
+    steps: int | None
+    timing: dict[str, Any]
+    created_at: datetime
+
+
+class PlanPage(_Out):
+    items: list[PlanRecord]
+    limit: int
+    offset: int
+
+
+class Health(_Out):
+    status: str = "ok"
+    version: str
+
+
+class Check(_Out):
+    ok: bool
+    detail: str | None = None
+
+
+class Ready(_Out):
+    ready: bool
+    status: Literal["ready", "not ready"]
+    checks: dict[str, Check]

@@ -332,7 +332,8 @@ class _BaseClient:
     # ---- bodies of the routes (shared by sync and async)
     @staticmethod
     def _step_body(
-        joints: Any, scene: SceneLike | None, scene_id: str | None, planner: str, seed: int | None
+        joints: Any, scene: SceneLike | None, scene_id: str | None, planner: str, seed: int | None,
+        last_status: str | None = None,
     ) -> dict[str, Any]:
         if (scene is None) == (scene_id is None):
             raise ValueError("step() needs exactly one of scene= or scene_id=")
@@ -343,6 +344,9 @@ class _BaseClient:
             body["scene_id"] = scene_id
         if seed is not None:
             body["seed"] = int(seed)
+        if last_status is not None:
+            # The previous answer's status: after a rejected move the service samples a different action.
+            body["last_status"] = last_status
         return body
 
     @staticmethod

@@ -188,11 +188,12 @@ class Client(_BaseClient):
         scene_id: str | None = None,
         planner: str = "augment",
         seed: int | None = None,
+        last_status: str | None = None,
         *,
         timeout: TimeoutLike = NOT_GIVEN,
     ) -> StepResult:
         """``POST /v1/step``: where to go next from ``joints``; give exactly one of ``scene`` / ``scene_id``."""
-        body = self._step_body(joints, scene, scene_id, planner, seed)
+        body = self._step_body(joints, scene, scene_id, planner, seed, last_status)
         return parse_model(StepResult, self._request("POST", "/v1/step", json=body, timeout=timeout))
 
     def retrieve(self, scene: SceneLike, k: int = 1, *, timeout: TimeoutLike = NOT_GIVEN) -> RetrieveResult:
@@ -394,10 +395,11 @@ class AsyncClient(_BaseClient):
         scene_id: str | None = None,
         planner: str = "augment",
         seed: int | None = None,
+        last_status: str | None = None,
         *,
         timeout: TimeoutLike = NOT_GIVEN,
     ) -> StepResult:
-        body = self._step_body(joints, scene, scene_id, planner, seed)
+        body = self._step_body(joints, scene, scene_id, planner, seed, last_status)
         return parse_model(StepResult, await self._request("POST", "/v1/step", json=body, timeout=timeout))
 
     async def retrieve(self, scene: SceneLike, k: int = 1, *, timeout: TimeoutLike = NOT_GIVEN) -> RetrieveResult:

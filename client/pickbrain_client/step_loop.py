@@ -94,10 +94,14 @@ class _LoopBase:
         self.raise_on_error = raise_on_error
         self.scene_id: Optional[str] = None
 
-    def _step_kwargs(self) -> dict[str, Any]:
+    def _step_kwargs(self, i: int, previous: Optional[StepResult]) -> dict[str, Any]:
+        # /v1/step is stateless: a per-step seed and the previous move's status keep a rejected move
+        # from being proposed again from the same joints.
+        kw: dict[str, Any] = {"planner": self.planner, "seed": (self.seed or 0) + i,
+                              "last_status": getattr(previous, "status", None)}
         if self.scene_id is not None:
-            return {"scene_id": self.scene_id, "planner": self.planner, "seed": self.seed}
-        return {"scene": self.scene, "planner": self.planner, "seed": self.seed}
+            return {"scene_id": self.scene_id, **kw}
+        return {"scene": self.scene, **kw}
 
     @staticmethod
     def _actual(commanded: Joints, moved: Optional[Sequence[float]]) -> Joints:
@@ -149,8 +153,9 @@ class StepLoop(_LoopBase):
             if self.register and self.scene_id is None:
                 self.scene_id = self.client.register_scene(self.scene)
             out.scene_id = self.scene_id or self.scene.get("id")
+            r = None
             for i in range(self.max_steps):
-                r = self.client.step(current, **self._step_kwargs())
+                r = self.client.step(current, **self._step_kwargs(i, r))
                 moved = self.move_arm(list(r.joints)) if self.move_arm is not None else None
                 current = self._actual(r.joints, moved)
                 self._record(out, r, current)
@@ -199,8 +204,9 @@ class AsyncStepLoop(_LoopBase):
             if self.register and self.scene_id is None:
                 self.scene_id = await self.client.register_scene(self.scene)
             out.scene_id = self.scene_id or self.scene.get("id")
+            r = None
             for i in range(self.max_steps):
-                r = await self.client.step(current, **self._step_kwargs())
+                r = await self.client.step(current, **self._step_kwargs(i, r))
                 moved = self.move_arm(list(r.joints)) if self.move_arm is not None else None
                 if inspect.isawaitable(moved):
                     moved = await moved

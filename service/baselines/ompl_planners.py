@@ -1,0 +1,648 @@
+"""Sampling-based baselines from OMPL (paper §4.1): RRT-Connect, RRT*, BIT* and AORRTC.
+
+Problem set-up, identical for every algorithm:
+
+- **Space**: the robot's 7-D joint space (`ob.RealVectorStateSpace`) bounded by its joint limits.
+- **State validity**: within the limits and ``not World.in_collision(q, margin)`` with a safety margin of
+  `DEFAULT_MARGIN` = 2 mm (the contract's checker tests contact at distance 0 with `getClosestPoints`;
+  the margin absorbs the difference between that test and the contact-pass query the planner uses, and the
+  rounding of re-interpolated configurations). If the start itself is within the margin of an obstacle
+  the margin is lowered (1 mm, then 0) for that scene; `details["margin_m"]` says which was used.
+- **Motion validity**: a Python `ob.MotionValidator` that checks exactly the configurations the checker
+  will check, ``service.sim.world.interpolate(q0, q1, 0.01)`` (no joint moves more than 0.01 rad between
+  neighbours), in coarse-to-fine (bisection) order so that blocked motions are rejected early. OMPL's
+  default discrete validator with a longest-valid-segment fraction would step in the L2 metric, checking
+  up to ~2.6x as many states for the same per-joint resolution.
+- **Goal**: the cutting-pose set, not one configuration. Within the budget (`goal_fraction` of it, up to
+  `goal_fraction_max` while nothing was found) we sample tool poses with the origin at k and z_tool
+  orthogonal to v_b1: the approach angle theta about v_b1 (theta = 0 is the approach from the robot's
+  side, along -x of the target frame T_k; a grid of 0, +-30, +-60, +-90 deg first, then N(0, 0.6 rad))
+  and a roll psi about the approach axis (8 grid values, then uniform). A pose whose hand touches an
+  obstacle is dropped before any IK (`HandProxy`: a parked copy of the robot whose tool-rigid links are
+  put at the pose; ~0.5 ms a pose against 2-6 ms an IK call, and in the complex scenes over 90 % of the
+  poses are blocked, so several times more poses are tried in the same time; with it 8 of the first 10
+  test-complex scenes yielded a goal within 0.5 s on a loaded machine).
+  After the grid, half the poses are local perturbations (N(0, 0.08) rad in approach angle, N(0, 0.12)
+  in roll) of the 8 blocked poses whose hand penetrates least, a search guided by penetration depth
+  into the narrow gaps: on the first 40 `experience` scenes (2 seeds) the worst case fell from 1221
+  poses (and one scene with no goal in 4 s) to 248. The free poses are solved by `World.ik` from
+  start_joints, the rest pose (or a goal found earlier) and a random configuration; a solution is kept if it is within limits, collision-free (with the margin),
+  passes `World.is_cutting_pose` and is >= 0.1 rad from the kept ones. All kept ones go into an
+  `ob.GoalStates`. Goal sampling time counts in `planning_time_s`.
+- **Optimisation objective**: OMPL's default (joint-space path length). RRT*, BIT* and AORRTC are
+  anytime: they use the whole search budget (minus `simplify_fraction` reserved for simplification);
+  RRT-Connect stops at its first solution.
+- **Parameters**: OMPL's defaults except the maximum extension (`DEFAULT_RANGE`): RRT-Connect 0.1 rad
+  and AORRTC 0.25 rad instead of 0.2 x the space's extent (2.9 rad). The cutting configurations sit in
+  narrow, hand-shaped gaps of the clutter and a tree only grows out of one in short steps (OMPL's
+  RRT-Connect does not keep partial extensions). Chosen on the first 16 scenes of the `experience` split
+  (complex regime, never a test split), 2 s, seed 0, on a loaded 2-core machine: RRT-Connect solved
+  1/2/3/6/7/9/9 of 16 with range default/1.0/0.5/0.25/0.15/0.1/0.05; AORRTC 7/4/10/9 with
+  default/0.5/0.25/0.1. RRT* solved 0/16 with the default, 0.5, 0.25 and 0.1, so it keeps OMPL's;
+  BIT* (no range) solved 0, 0 and 1 of 16 with 100 (default), 30 and 300 samples per batch: default.
+- **Simplification** (optional, on by default): ``ss.simplifySolution`` in the remaining budget, less
+  an estimate of the re-verification time. The returned path is re-verified at the checker's
+  configurations (the simplifier subdivides and smooths segments) and the shortest verified candidate
+  (simplified or raw) is returned; `details["simplified"]` says which.
+- **Budget**: the search gets OMPL's timed termination condition (the budget left after goal sampling,
+  less `simplify_fraction` for anytime planners); in addition the validity callbacks raise `_Abort` at
+  the deadline (during simplification: at the deadline less the verification estimate). nanobind carries
+  it through OMPL's C++ frames, so an overrunning simplifier and a planner that ignores its termination
+  condition (AORRTC often does: 36 of its 100 test-complex searches) both stop (`details["aborted"]`); a
+  solution the aborted planner had already reported is still used if it passes re-verification (34 of
+  those 36 did, 2 did not), else the plan is a `timeout`. What runs after the deadline is the
+  re-verification of the path (tens of ms) and, outside `planning_time_s`, the tool path.
+- **AORRTC workaround**: OMPL 2.0.1's AORRTC returns a zero-length goal-to-goal path, or loops, when the
+  start connects straight to a goal (ompl/ompl#1420; fix pending in #1471). Its straight-line check is
+  therefore done here first (shortest collision-free straight motion to a goal; `details
+  ["direct_connection"]`), and AORRTC only runs when there is none. The straight motion is returned as
+  is (AORRTC would go on optimising toward other goals): 89 of the 100 test-simple plans and 6 of the
+  100 test-complex ones are such direct connections.
+- **Result**: the contract's `PlanResult`. `joint_path` starts at start_joints (OMPL copies the start
+  state exactly) and ends at one of the goal states. Approximate OMPL solutions are failures
+  (`no_solution`); OMPL's TIMEOUT (nothing found) is `timeout`; no valid cutting configuration found is
+  `invalid_ik`. `planning_time_s` is wall clock from the call until the joint path exists (world
+  construction, goal sampling, search and simplification); tool path / length computation afterwards is
+  in `timing["postprocess_s"]`.
+- **Seeds**: OMPL's global seed generator is reseeded with ``seed + 1`` (OMPL ignores 0) right before the
+  planner and its samplers are built (`ompl.util.RNG.setSeed`), and goal sampling uses
+  ``numpy.random.default_rng(seed)``; reruns reproduce up to the iterations a wall-clock budget allows.
+
+AIT* (the paper's fourth baseline) is not exposed by OMPL 2.0.1's Python bindings (``dir(ompl.geometric)``
+has AORRTC, BFMT, BITstar, BKPIECE1, FMT, InformedRRTstar, KPIECE1, LBKPIECE1, PRM, PRMstar, RRT,
+RRTConnect, RRTstar, SORRTstar — no AITstar/EITstar/ABITstar); AORRTC (asymptotically optimal
+RRT-Connect, new in OMPL 2.0) stands in as the fourth, anytime-optimal planner.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from service.planning.planners import DEFAULT_BUDGET_S, register
+from service.scene.frames import scene_frame
+from service.scene.geometry import matrix_to_quat
+from service.scene.models import Failure, PlanResult, Scene
+from service.sim.checker import tool_path_length
+from service.sim.world import MOTION_RESOLUTION, World, interpolate
+
+DEFAULT_MARGIN = 0.002
+"""Safety margin (m) of the planner's collision test; the checker's test is contact at distance 0."""
+
+ALGORITHMS = ("rrtconnect", "rrtstar", "bitstar", "aorrtc")
+DEFAULT_RANGE: dict[str, float] = {"rrtconnect": 0.1, "aorrtc": 0.25}
+"""Per-algorithm maximum extension (rad, L2) where it differs from OMPL's default (see module docstring)."""
+
+_OMPL_LOG_QUIET = True
+
+
+def _ompl():
+    """Import OMPL lazily (the registry must be importable without it) and quieten its log."""
+    import ompl.base as ob
+    import ompl.geometric as og
+    import ompl.util as ou
+
+    global _OMPL_LOG_QUIET
+    if _OMPL_LOG_QUIET:
+        ou.setLogLevel(ou.LOG_WARN)
+        _OMPL_LOG_QUIET = False
+    return ob, og, ou
+
+
+@dataclass(frozen=True)
+class OmplOptions:
+    margin: float = DEFAULT_MARGIN
+    """Collision margin (m) of state and motion validity."""
+    resolution: float = MOTION_RESOLUTION
+    """Largest per-joint step (rad) between checked configurations of a motion (the checker's 0.01)."""
+    goal_fraction: float = 0.25
+    """Share of the budget goal sampling may take once at least one goal was found."""
+    goal_fraction_max: float = 0.6
+    """Share of the budget goal sampling may take while none was found."""
+    max_goals: int = 8
+    """Stop goal sampling once this many distinct valid cutting configurations are found."""
+    goal_min_separation: float = 0.1
+    """Kept goal configurations differ by at least this (rad, L2)."""
+    goal_local_search: bool = True
+    """After the grid, half the poses perturb one of the least-blocked poses seen (see sample_cutting_goals)."""
+    simplify: bool = True
+    simplify_fraction: float = 0.1
+    """Share of the budget reserved for simplification when an anytime planner would use it all."""
+    stop_on_first: bool = False
+    """Stop anytime planners at their first exact solution (tests use it with a generous budget)."""
+    range: float | None = None
+    """Planner's maximum extension (rad, L2); None = `DEFAULT_RANGE`, else OMPL's 0.2 x the extent."""
+    samples_per_batch: int | None = None
+    """BIT*'s samples per batch; None = OMPL's default (100)."""
+
+
+def cutting_quaternion(frame, theta: float, psi: float) -> np.ndarray:
+    """Tool orientation with z_tool orthogonal to v_b1: approach angle `theta` about v_b1 (0 = from the
+    robot's side) and roll `psi` about the approach axis. -> (4,) [x, y, z, w]."""
+    x_t, y_t, z_t = frame.rotation[:, 0], frame.rotation[:, 1], frame.rotation[:, 2]
+    approach = -math.cos(theta) * x_t + math.sin(theta) * y_t
+    u0 = z_t  # v_b1, orthogonal to the approach
+    w0 = np.cross(approach, u0)
+    tool_x = math.cos(psi) * u0 + math.sin(psi) * w0
+    tool_y = np.cross(approach, tool_x)
+    return matrix_to_quat(np.stack([tool_x, tool_y, approach], axis=1))
+
+
+class HandProxy:
+    """A parked second copy of the robot in the same PyBullet client, used to reject a candidate tool
+    pose before paying for IK: the links rigidly attached to the tool frame (the last arm link, the hand
+    and its fingers at their default opening, as in `World`) are put at the pose by moving the copy's
+    base, and their contacts with the scene's obstacles are read. If they touch, no IK solution of the
+    pose can be collision-free. One per (client, robot), parked 50 m below the world when idle; `World`'s
+    queries only look at their own obstacle bodies, so the copy never disturbs them."""
+
+    PARK = (0.0, 0.0, -50.0)
+
+    def __init__(self, client, spec, robot_body: int):
+        self.client = client
+        self.body = client.loadURDF(spec.urdf, basePosition=self.PARK, useFixedBase=True)
+        names, parent = {}, {}
+        for j in range(client.getNumJoints(self.body)):
+            info = client.getJointInfo(self.body, j)
+            names[info[1].decode()] = j
+            names[info[12].decode()] = j
+            parent[j] = info[16]
+        tool = names[spec.tool_link]
+        last = names[spec.joint_names[-1]]  # child link of the last arm joint
+
+        def descends(link: int) -> bool:
+            while link != -1:
+                if link == last:
+                    return True
+                link = parent[link]
+            return False
+
+        self.rigid_links = frozenset(j for j in parent if descends(j))
+        # Only the tool-rigid links take part in collision detection, and never with the robot itself:
+        # the rest of the copy would add costly mesh-mesh pairs.
+        robot = robot_body
+        for j in [-1, *parent]:
+            if j not in self.rigid_links:
+                client.setCollisionFilterGroupMask(self.body, j, 0, 0)
+        for j in self.rigid_links:
+            for r in range(-1, client.getNumJoints(robot)):
+                client.setCollisionFilterPair(self.body, robot, j, r, 0)
+        client.resetBasePositionAndOrientation(self.body, [0, 0, 0], [0, 0, 0, 1])
+        for name, v in zip(spec.joint_names, spec.rest):
+            client.resetJointState(self.body, names[name], float(v))
+        st = client.getLinkState(self.body, tool, computeForwardKinematics=True)
+        self._tool_inv = client.invertTransform(st[4], st[5])
+        self.park()
+
+    def park(self) -> None:
+        self.client.resetBasePositionAndOrientation(self.body, self.PARK, [0, 0, 0, 1])
+
+    def penetration(self, position, quaternion, obstacles: frozenset, margin: float) -> float:
+        """How far (m, summed over contact points) the tool-rigid links come inside `margin` of the bodies
+        in `obstacles` at this tool pose; 0 when they stay clear."""
+        c = self.client
+        pos, orn = c.multiplyTransforms(list(position), list(quaternion), *self._tool_inv)
+        c.resetBasePositionAndOrientation(self.body, pos, orn)
+        c.performCollisionDetection()
+        depth = 0.0
+        for cp in c.getContactPoints(bodyA=self.body):
+            if cp[3] in self.rigid_links and cp[2] in obstacles and cp[8] <= margin:
+                depth += margin - cp[8] + 1e-9
+        return depth
+
+    def touches(self, position, quaternion, obstacles: frozenset, margin: float) -> bool:
+        """Do the tool-rigid links come within `margin` of a body in `obstacles` at this tool pose?"""
+        return self.penetration(position, quaternion, obstacles, margin) > 0.0
+
+
+_hand_proxies: dict[tuple[int, str], HandProxy] = {}
+
+
+def hand_proxy(world: World) -> HandProxy:
+    key = (id(world.client), world.spec.name)
+    if key not in _hand_proxies:
+        _hand_proxies[key] = HandProxy(world.client, world.spec, world.robot.body)
+    return _hand_proxies[key]
+
+
+@dataclass
+class GoalSampling:
+    goals: list[np.ndarray]
+    poses: int
+    """Candidate tool poses drawn."""
+    hand_rejected: int
+    """Poses whose hand (HandProxy) touched an obstacle: no IK was tried."""
+    attempts: int
+    """IK calls."""
+    ik_failures: int
+    rejected_collision: int
+    rejected_posture: int
+    duplicates: int
+    time_s: float
+
+
+_THETA_GRID = (0.0, math.pi / 6, -math.pi / 6, math.pi / 3, -math.pi / 3, math.pi / 2, -math.pi / 2)
+_PSI_GRID = tuple(i * math.pi / 4 for i in range(-3, 5))
+THETA_SIGMA = 0.6
+"""Random approach angles about v_b1 are drawn from N(0, THETA_SIGMA) (rad): from the robot's side first."""
+ELITE = 8
+"""Blocked poses kept for the local search: those whose hand penetrates the obstacles least."""
+LOCAL_SIGMA = (0.08, 0.12)
+"""Local search steps (rad) in approach angle and roll around a kept blocked pose."""
+
+
+def sample_cutting_goals(world: World, rng: np.random.Generator, soft_deadline: float, hard_deadline: float,
+                         opts: OmplOptions, valid, margin: float = DEFAULT_MARGIN) -> GoalSampling:
+    """Valid cutting configurations of `world.scene` until `opts.max_goals` are found, `soft_deadline`
+    passes with at least one found, or `hard_deadline` passes (perf_counter times).
+
+    Poses: a deterministic grid (approach angle theta in 0, +-30, +-60, +-90 deg about v_b1, 8 rolls),
+    then random draws theta ~ N(0, THETA_SIGMA), roll ~ U(-pi, pi). A pose whose hand touches an
+    obstacle (`HandProxy`, with `margin`) is dropped before IK; otherwise IK is tried from the start
+    configuration, the rest pose and a random configuration (after the grid, a goal found earlier
+    replaces the rest pose half of the time), and the first solution that is a valid cutting
+    configuration and not within `opts.goal_min_separation` of a kept one is kept."""
+    scene = world.scene
+    frame = scene_frame(scene)
+    spec = world.spec
+    lo, hi = spec.lower_array, spec.upper_array
+    start, rest = np.asarray(scene.start_joints, float), np.asarray(spec.rest, float)
+    grid = [(t, p) for t in _THETA_GRID for p in _PSI_GRID]
+    proxy = hand_proxy(world)
+    obstacles = frozenset(world.obstacle_bodies)
+    goals: list[np.ndarray] = []
+    elite: list[tuple[float, float, float]] = []  # (penetration, theta, psi) of the least-blocked poses
+    stats = dict(poses=0, hand_rejected=0, attempts=0, ik_failures=0, rejected_collision=0,
+                 rejected_posture=0, duplicates=0)
+    t0 = time.perf_counter()
+    try:
+        while True:
+            now = time.perf_counter()
+            if len(goals) >= opts.max_goals or now >= hard_deadline or (goals and now >= soft_deadline):
+                break
+            i = stats["poses"]
+            stats["poses"] += 1
+            if i < len(grid):
+                theta, psi = grid[i]
+            elif opts.goal_local_search and elite and rng.random() < 0.5:
+                _, theta0, psi0 = elite[int(rng.integers(len(elite)))]
+                theta = float(np.clip(theta0 + rng.normal(0.0, LOCAL_SIGMA[0]), -math.pi, math.pi))
+                psi = float(psi0 + rng.normal(0.0, LOCAL_SIGMA[1]))
+            else:
+                theta = float(np.clip(rng.normal(0.0, THETA_SIGMA), -math.pi, math.pi))
+                psi = float(rng.uniform(-math.pi, math.pi))
+            quat = cutting_quaternion(frame, theta, psi)
+            depth = proxy.penetration(scene.k, quat, obstacles, margin)
+            if depth > 0.0:
+                stats["hand_rejected"] += 1
+                if len(elite) < ELITE or depth < elite[-1][0]:
+                    elite.append((depth, theta, psi))
+                    elite.sort(key=lambda e: e[0])
+                    del elite[ELITE:]
+                continue
+            second = goals[int(rng.integers(len(goals)))] if goals and i >= len(grid) and rng.random() < 0.5 \
+                else rest
+            for seed_q in (start, second, rng.uniform(lo, hi)):
+                if time.perf_counter() >= hard_deadline:
+                    break
+                stats["attempts"] += 1
+                sol = world.ik(scene.k, quat, seed=seed_q)
+                if not sol.success:
+                    stats["ik_failures"] += 1
+                    continue
+                q = sol.q
+                if not world.is_cutting_pose(q):
+                    stats["rejected_posture"] += 1
+                    continue
+                if not valid(q):
+                    stats["rejected_collision"] += 1
+                    continue
+                if any(np.linalg.norm(q - g) < opts.goal_min_separation for g in goals):
+                    stats["duplicates"] += 1
+                    continue
+                goals.append(q)
+                break  # one configuration per pose; move on to another pose
+    finally:
+        proxy.park()
+    return GoalSampling(goals=goals, time_s=time.perf_counter() - t0, **stats)
+
+
+def _joint_length(path: np.ndarray) -> float:
+    """L2 joint-space length (OMPL's path-length objective in this space)."""
+    return float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1))) if len(path) > 1 else 0.0
+
+
+def _checked_states(path: np.ndarray, resolution: float) -> int:
+    """How many configurations `interpolate` checks along a joint path."""
+    steps = np.abs(np.diff(path, axis=0)).max(axis=1) / resolution
+    return int(np.sum(np.maximum(1, np.ceil(steps - 1e-12))))
+
+
+def _bisection_order(n: int) -> list[int]:
+    """Indices 1..n (n = last) in coarse-to-fine order: n, then midpoints of ever finer halvings."""
+    order, seen = [n], {0, n}
+    segments = [(0, n)]
+    while segments:
+        nxt = []
+        for a, b in segments:
+            if b - a < 2:
+                continue
+            m = (a + b) // 2
+            if m not in seen:
+                seen.add(m)
+                order.append(m)
+            nxt += [(a, m), (m, b)]
+        segments = nxt
+    return order
+
+
+class _Abort(Exception):
+    """Raised from the validity callbacks past the deadline; nanobind carries it through OMPL's C++ frames
+    back to `solve`/`simplifySolution`, so a planner that never returns (AORRTC's loop, ompl/ompl#1471)
+    still does."""
+
+
+class OmplPlanner:
+    """One OMPL algorithm behind the `Planner` protocol. Build via `get_planner("ompl:<algorithm>")`."""
+
+    def __init__(self, algorithm: str, **options: Any):
+        if algorithm not in ALGORITHMS:
+            raise ValueError(f"unknown OMPL algorithm {algorithm!r}; known: {ALGORITHMS}")
+        self.algorithm = algorithm
+        self.name = f"ompl:{algorithm}"
+        self.options = replace(OmplOptions(), **options)
+        if self.options.resolution > 0.02:
+            raise ValueError("motion resolution must be <= 0.02 rad")
+
+    def _make_planner(self, og, si):
+        cls = {"rrtconnect": og.RRTConnect, "rrtstar": og.RRTstar, "bitstar": og.BITstar,
+               "aorrtc": og.AORRTC}[self.algorithm]
+        planner = cls(si)
+        rng = self.options.range if self.options.range is not None else DEFAULT_RANGE.get(self.algorithm)
+        if rng is not None and hasattr(planner, "setRange"):
+            planner.setRange(float(rng))
+        if self.options.samples_per_batch is not None and hasattr(planner, "setSamplesPerBatch"):
+            planner.setSamplesPerBatch(int(self.options.samples_per_batch))
+        return planner
+
+    def warm_up(self, scene: Scene) -> None:
+        """Pay the per-process costs (OMPL import, robot and HandProxy loading) before a timed plan."""
+        _ompl()
+        with World(scene) as world:
+            hand_proxy(world)
+
+    @property
+    def anytime(self) -> bool:
+        return self.algorithm != "rrtconnect"
+
+    def plan(self, scene: Scene, budget_s: float = DEFAULT_BUDGET_S, seed: int = 0) -> PlanResult:
+        t0 = time.perf_counter()
+        budget_s = float(budget_s)
+        deadline = t0 + budget_s
+        ob, og, ou = _ompl()
+        opts = self.options
+        timing: dict[str, float] = {}
+        details: dict[str, Any] = {"algorithm": self.algorithm, "options": asdict(opts),
+                                   "ompl_seed": int(seed) + 1, "simplified": False}
+        start = np.asarray(scene.start_joints, float)
+
+        def fail(failure: Failure, reason: str) -> PlanResult:
+            details["reason"] = reason
+            return PlanResult(scene_id=scene.id, planner=self.name, success=False, failure=failure,
+                              joint_path=[start.tolist()], tool_path=[], path_length_m=None,
+                              planning_time_s=time.perf_counter() - t0, timing=timing, details=details)
+
+        with World(scene) as world:
+            spec = world.spec
+            dof = spec.dof
+            lo, hi = spec.lower_array, spec.upper_array
+            timing["world_s"] = time.perf_counter() - t0
+
+            margin = next((m for m in (opts.margin, opts.margin / 2, 0.0) if not world.in_collision(start, m)),
+                          None)
+            if margin is None:
+                return fail(Failure.collision, "start configuration in collision")
+            details["margin_m"] = margin
+            counters = {"states": 0, "motions": 0, "motion_states": 0}
+            # Past `abort_at[0]` the validity callbacks raise _Abort: at the deadline during the search
+            # (OMPL's own termination condition comes first; this stops a planner that ignores it, see
+            # _Abort), before the verification reserve during simplification.
+            abort_at = [deadline]
+
+            def valid_q(q: np.ndarray) -> bool:
+                return bool(np.all(q >= lo) and np.all(q <= hi)) and not world.in_collision(q, margin)
+
+            def motion_valid(q0: np.ndarray, q1: np.ndarray) -> bool:
+                """The checker's configurations interpolate(q0, q1)[1:], coarse to fine."""
+                qs = interpolate(q0, q1, opts.resolution)
+                for k in _bisection_order(len(qs) - 1):
+                    counters["motion_states"] += 1
+                    if not valid_q(qs[k]):
+                        return False
+                return True
+
+            if world.is_cutting_pose(start):  # nothing to plan: the one-waypoint path is a success
+                details["reason"] = "start is a cutting configuration"
+                return PlanResult(scene_id=scene.id, planner=self.name, success=True, failure=None,
+                                  joint_path=[start.tolist()], tool_path=[world.fk(start).as_list()],
+                                  path_length_m=0.0, planning_time_s=time.perf_counter() - t0, steps=0,
+                                  timing=timing, details=details)
+
+            # -- goal set --------------------------------------------------------------------------
+            rng = np.random.default_rng(seed)
+            gs = sample_cutting_goals(world, rng, t0 + opts.goal_fraction * budget_s,
+                                      t0 + opts.goal_fraction_max * budget_s, opts, valid_q, margin)
+            timing["goal_sampling_s"] = gs.time_s
+            details["goal_sampling"] = {k: v for k, v in asdict(gs).items() if k != "goals"}
+            details["goal_states"] = len(gs.goals)
+            if not gs.goals:
+                return fail(Failure.invalid_ik, "no valid cutting configuration found within the budget")
+
+            raw_path: np.ndarray | None = None
+            if self.algorithm == "aorrtc":
+                # OMPL 2.0.1's AORRTC returns a zero-length goal-to-goal path, or never returns, when the
+                # start connects straight to a goal (ompl/ompl#1420, fix pending in #1471). Do its
+                # straight-line check here: the shortest collision-free straight motion to a goal.
+                t_direct = time.perf_counter()
+                for q in sorted(gs.goals, key=lambda g: float(np.linalg.norm(g - start))):
+                    if time.perf_counter() >= deadline:
+                        break
+                    if motion_valid(start, q):
+                        raw_path = np.stack([start, q])
+                        break
+                timing["direct_check_s"] = time.perf_counter() - t_direct
+                details["direct_connection"] = raw_path is not None
+
+            if raw_path is None:
+                # -- OMPL problem ------------------------------------------------------------------
+                space = ob.RealVectorStateSpace(dof)
+                bounds = ob.RealVectorBounds(dof)
+                for j in range(dof):
+                    bounds.setLow(j, float(lo[j]))
+                    bounds.setHigh(j, float(hi[j]))
+                space.setBounds(bounds)
+                ss = og.SimpleSetup(space)
+                si = ss.getSpaceInformation()
+
+                def as_array(s) -> np.ndarray:
+                    return np.fromiter((s[j] for j in range(dof)), float, dof)
+
+                def state_valid(s) -> bool:
+                    counters["states"] += 1
+                    if time.perf_counter() >= abort_at[0]:
+                        raise _Abort
+                    return valid_q(as_array(s))
+
+                class _Motion(ob.MotionValidator):
+                    """`motion_valid` for OMPL: the end state is checked, the start state not."""
+
+                    def checkMotion(self, s1, s2) -> bool:  # noqa: N802 (OMPL's name)
+                        counters["motions"] += 1
+                        if time.perf_counter() >= abort_at[0]:
+                            raise _Abort
+                        return motion_valid(as_array(s1), as_array(s2))
+
+                ss.setStateValidityChecker(state_valid)
+                motion_validator = _Motion(si)
+                si.setMotionValidator(motion_validator)
+                s_start = space.allocState()
+                for j in range(dof):
+                    s_start[j] = float(start[j])
+                ss.setStartState(s_start)
+                goal = ob.GoalStates(si)
+                for q in gs.goals:
+                    s = space.allocState()
+                    for j in range(dof):
+                        s[j] = float(q[j])
+                    goal.addState(s)
+                ss.setGoal(goal)
+
+                # Reseed OMPL right before the planner and its samplers are allocated.
+                ou.setLogLevel(ou.LOG_NONE)  # setSeed complains (harmlessly) once any RNG exists
+                ou.RNG.setSeed(int(seed) + 1)
+                ou.setLogLevel(ou.LOG_WARN)
+                if opts.stop_on_first:
+                    # Anytime planners stop once the objective is satisfied; any cost satisfies this one.
+                    objective = ob.PathLengthOptimizationObjective(si)
+                    objective.setCostThreshold(ob.Cost(math.inf))
+                    ss.setOptimizationObjective(objective)
+                planner = self._make_planner(og, si)
+                ss.setPlanner(planner)
+                ss.setup()
+                if hasattr(planner, "getRange"):
+                    details["range_rad"] = float(planner.getRange())
+
+                # -- search ------------------------------------------------------------------------
+                reserve = opts.simplify_fraction * budget_s if (opts.simplify and self.anytime) else 0.0
+                solve_s = deadline - time.perf_counter() - reserve
+                if solve_s <= 0.0:
+                    return fail(Failure.timeout, "budget spent before the search could start")
+                ptc = ob.timedPlannerTerminationCondition(float(solve_s))
+                if opts.stop_on_first:  # AORRTC ignores the threshold; RRT* reports only at its end
+                    ptc = ob.plannerOrTerminationCondition(
+                        ptc, ob.exactSolnPlannerTerminationCondition(ss.getProblemDefinition()))
+                t_solve = time.perf_counter()
+                try:
+                    status_name = ss.solve(ptc).asString()
+                except _Abort:
+                    # A planner that ignored its termination condition; a solution it had already
+                    # reported to the problem definition is still used.
+                    details["aborted"] = True
+                    status_name = "aborted"
+                timing["solve_s"] = time.perf_counter() - t_solve
+                details["ompl_status"] = status_name
+                if not ss.haveExactSolutionPath():
+                    details["counters"] = dict(counters)
+                    if ss.haveSolutionPath():
+                        return fail(Failure.no_solution, f"only an approximate solution ({status_name})")
+                    return fail(Failure.timeout, f"no solution within the budget ({status_name})")
+                path = ss.getSolutionPath()
+                raw_path = np.array([as_array(path.getState(i)) for i in range(path.getStateCount())])
+                details["cost_raw_rad"] = _joint_length(raw_path)
+            else:
+                ss = None
+            details["waypoints_raw"] = len(raw_path)
+
+            def verified(qs: np.ndarray) -> bool:
+                """Starts at start, ends in a cutting pose, every segment free at the checker's
+                configurations (with the margin, no cut-off)."""
+                return (len(qs) >= 2 and bool(np.allclose(qs[0], start, atol=1e-9, rtol=0.0))
+                        and world.is_cutting_pose(qs[-1])
+                        and all(motion_valid(q0, q1) for q0, q1 in zip(qs[:-1], qs[1:])))
+
+            # -- simplification --------------------------------------------------------------------
+            # ss.simplifySolution in the remaining budget less the time re-verification will take
+            # (estimated from this run's cost per checked configuration), stopped by _Abort. An
+            # interrupted simplifier may leave a modified path behind (checkAndRepair samples into it), so
+            # candidates are re-verified, shortest (joint space, OMPL's objective) first, and the first
+            # that passes is returned; the raw path is always a candidate.
+            per_state = timing.get("solve_s", 0.0) / max(1, counters["motion_states"] + counters["states"])
+            verify_est = per_state * _checked_states(raw_path, opts.resolution)
+            candidates = [("raw", raw_path)]
+            if opts.simplify and ss is not None:
+                remaining = deadline - verify_est - time.perf_counter()
+                if remaining > 0.01:
+                    abort_at[0] = deadline - verify_est
+                    t_simp = time.perf_counter()
+                    try:
+                        ss.simplifySolution(float(remaining))
+                    except _Abort:
+                        details["simplify_interrupted"] = True
+                    timing["simplify_s"] = time.perf_counter() - t_simp
+                    path = ss.getSolutionPath()
+                    simplified = np.array([as_array(path.getState(i)) for i in range(path.getStateCount())])
+                    if not np.array_equal(simplified, raw_path):
+                        candidates.append(("simplified", simplified))
+                else:
+                    details["simplify_skipped"] = "no budget left"
+            t_ver = time.perf_counter()
+            chosen = next(((tag, qs) for tag, qs in sorted(candidates, key=lambda c: _joint_length(c[1]))
+                           if verified(qs)), None)
+            timing["verify_s"] = time.perf_counter() - t_ver
+            details["counters"] = dict(counters)
+            if chosen is None:
+                if details.get("aborted"):  # the aborted planner's partial solution is not to be trusted
+                    return fail(Failure.timeout, "aborted; its reported solution failed re-verification")
+                return fail(Failure.collision, "the planner's path failed re-verification")
+            details["simplified"] = chosen[0] == "simplified"
+            if len(candidates) > 1 and not details["simplified"]:
+                details["simplify_rejected"] = "simplified path failed re-verification; raw path kept"
+            details["cost_rad"] = _joint_length(chosen[1])
+            joint_path = chosen[1].copy()
+            joint_path[0] = start  # OMPL copies the start exactly; make it explicit
+            details["waypoints"] = len(joint_path)
+            planning_time = time.perf_counter() - t0
+
+            # -- result ----------------------------------------------------------------------------
+            t_post = time.perf_counter()
+            tool_path = [world.fk(q).as_list() for q in joint_path]
+            length = tool_path_length(world, joint_path)
+            timing["postprocess_s"] = time.perf_counter() - t_post
+        return PlanResult(scene_id=scene.id, planner=self.name, success=True, failure=None,
+                          joint_path=joint_path.tolist(), tool_path=tool_path, path_length_m=length,
+                          planning_time_s=planning_time, steps=len(joint_path) - 1, timing=timing,
+                          details=details)
+
+
+def rrtconnect(**options: Any) -> OmplPlanner:
+    return OmplPlanner("rrtconnect", **options)
+
+
+def rrtstar(**options: Any) -> OmplPlanner:
+    return OmplPlanner("rrtstar", **options)
+
+
+def bitstar(**options: Any) -> OmplPlanner:
+    return OmplPlanner("bitstar", **options)
+
+
+def aorrtc(**options: Any) -> OmplPlanner:
+    return OmplPlanner("aorrtc", **options)
+
+
+for _name, _factory in (("ompl:rrtconnect", rrtconnect), ("ompl:rrtstar", rrtstar),
+                        ("ompl:bitstar", bitstar), ("ompl:aorrtc", aorrtc)):
+    register(_name, _factory)

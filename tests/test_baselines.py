@@ -1,0 +1,158 @@
+"""OMPL baselines behind the planner registry, every plan judged by the contract's checker.
+
+The planners run with `stop_on_first` and a generous but bounded budget, so that the file stays well
+under 90 s on two busy cores; the 2 s benchmark itself is `python -m bench.planners`.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.baselines.ompl_planners import OmplOptions, sample_cutting_goals
+from service.planning.planners import (Planner, UnknownPlanner, get_planner, planner_names, register,
+                                       unregister)
+from service.scene.models import Failure, Scene, load_scene
+from service.sim.checker import CheckFailure, check_plan
+from service.sim.world import World
+
+OMPL = ["ompl:rrtconnect", "ompl:rrtstar", "ompl:bitstar", "ompl:aorrtc"]
+BUDGET_S = 25.0
+"""Generous but bounded: with stop_on_first the planners return at their first solution (1-5 s here)."""
+WALL = {"kind": "box", "center": [0.45, 0.0, 0.58], "half_extents": [0.004, 0.12, 0.04],
+        "quaternion": [0, 0, 0, 1]}
+"""A thin wall between the start tool position and k: no straight joint motion reaches a cutting pose."""
+
+
+def _with_obstacles(scene: Scene, obstacles: list[dict]) -> Scene:
+    d = scene.model_dump()
+    d["obstacles"] = obstacles
+    return Scene.model_validate(d)
+
+
+@pytest.fixture(scope="module")
+def wall_scene() -> Scene:
+    return _with_obstacles(load_scene(str(Path(__file__).parent / "fixtures" / "orchard-0042.json")), [WALL])
+
+
+def _planner(name: str) -> Planner:
+    return get_planner(name, stop_on_first=True, max_goals=4)
+
+
+def _assert_valid_plan(scene: Scene, result, name: str):
+    assert result.planner == name and result.scene_id == scene.id
+    assert result.success and result.failure is None, result.details.get("reason")
+    assert np.allclose(result.joint_path[0], scene.start_joints, atol=0, rtol=0)
+    assert len(result.tool_path) == len(result.joint_path) and len(result.tool_path[0]) == 7
+    check = check_plan(scene, result.joint_path)
+    assert check.success, check.message
+    assert result.path_length_m == pytest.approx(check.path_length_m, rel=1e-9)
+    assert 0.0 < result.planning_time_s < BUDGET_S + 1.0
+    return check
+
+
+def test_registry_lists_and_builds_the_ompl_planners():
+    names = planner_names()
+    assert set(OMPL) <= set(names) and {"original", "augment"} <= set(names)
+    for name in OMPL:
+        p = get_planner(name)
+        assert isinstance(p, Planner) and p.name == name
+    with pytest.raises(UnknownPlanner, match="unknown planner 'nope'"):
+        get_planner("nope")
+
+
+def test_register_a_custom_planner(empty_scene):
+    class Fixed:
+        def __init__(self, scale=1.0):
+            self.name, self.scale = "test:fixed", scale
+
+        def plan(self, scene, budget_s=2.0, seed=0):
+            raise NotImplementedError
+
+    register("test:fixed", Fixed)
+    try:
+        p = get_planner("test:fixed", scale=2.0)
+        assert isinstance(p, Planner) and p.scale == 2.0 and "test:fixed" in planner_names()
+    finally:
+        unregister("test:fixed")
+    assert "test:fixed" not in planner_names()
+
+
+@pytest.mark.parametrize("name", OMPL)
+def test_solves_empty_scene(name, empty_scene):
+    result = _planner(name).plan(empty_scene, BUDGET_S, seed=0)
+    _assert_valid_plan(empty_scene, result, name)
+    assert result.details["goal_states"] >= 1 and "simplified" in result.details
+
+
+@pytest.mark.parametrize("name", OMPL)
+def test_detours_around_a_wall(name, wall_scene):
+    result = _planner(name).plan(wall_scene, BUDGET_S, seed=0)
+    check = _assert_valid_plan(wall_scene, result, name)
+    start, final = np.asarray(wall_scene.start_joints), np.asarray(result.joint_path[-1])
+    with World(wall_scene) as w:
+        assert not w.motion_free(start, final), "the straight motion to this goal should hit the wall"
+    assert len(result.joint_path) >= 3 and check.path_length_m > 0.05
+
+
+def test_reruns_reproduce(wall_scene):
+    a = _planner("ompl:rrtconnect").plan(wall_scene, BUDGET_S, seed=3)
+    b = _planner("ompl:rrtconnect").plan(wall_scene, BUDGET_S, seed=3)
+    assert a.success and b.success
+    assert np.array_equal(np.asarray(a.joint_path), np.asarray(b.joint_path))
+
+
+def test_goal_samples_are_cutting_configurations(wall_scene):
+    import time
+
+    with World(wall_scene) as w:
+        t = time.perf_counter()
+        gs = sample_cutting_goals(w, np.random.default_rng(0), t + 5.0, t + 5.0, OmplOptions(max_goals=3),
+                                  lambda q: not w.in_collision(q, 0.002))
+        assert len(gs.goals) == 3
+        for q in gs.goals:
+            assert w.spec.within_limits(q) and w.is_cutting_pose(q) and not w.in_contact_exact(q)
+
+
+def test_unreachable_target_is_a_failure(scene_dict):
+    scene_dict["operation_point"] = [1.6, 0.0, 0.5]
+    scene_dict["target_branch"] = {"a": [1.6, 0.0, 0.55], "b": [1.6, 0.0, 0.45], "radius": 0.002}
+    scene_dict["obstacles"] = []
+    scene = Scene.model_validate(scene_dict)
+    planner = get_planner("ompl:rrtconnect")
+    planner.warm_up(scene)  # the robot's and HandProxy's first loading are not part of a plan's budget
+    result = planner.plan(scene, 0.3, seed=0)
+    assert not result.success and result.failure is Failure.invalid_ik
+    assert result.joint_path == [list(scene.start_joints)]
+    assert result.planning_time_s < 0.3 + 0.5
+    assert not check_plan(scene, result.joint_path).success
+
+
+def test_checker_rejects_a_path_through_an_obstacle(empty_scene):
+    start = np.asarray(empty_scene.start_joints)
+    target = start + np.array([0.6, 0.3, 0.0, 0.3, 0.0, -0.2, 0.0])
+    with World(empty_scene) as w:
+        mid_tool = w.fk((start + target) / 2).position
+        assert np.linalg.norm(w.fk(start).position - mid_tool) > 0.08
+    blocked = _with_obstacles(empty_scene, [{"kind": "sphere", "center": list(mid_tool), "radius": 0.03}])
+    path = [start.tolist(), target.tolist()]
+    verdict = check_plan(blocked, path)
+    assert not verdict.success and verdict.failure is CheckFailure.collision
+    # the same path without the sphere is collision-free (it fails only for not reaching k)
+    assert check_plan(empty_scene, path).failure is CheckFailure.not_at_target
+
+
+def test_start_already_cutting_is_a_one_waypoint_success(empty_scene, scene_dict):
+    import time
+
+    with World(empty_scene) as w:
+        t = time.perf_counter()
+        q = sample_cutting_goals(w, np.random.default_rng(0), t + 5.0, t + 5.0, OmplOptions(max_goals=1),
+                                 lambda q: not w.in_collision(q, 0.002)).goals[0]
+    scene_dict["obstacles"] = []
+    scene_dict["start_joints"] = [float(v) for v in q]
+    scene = Scene.model_validate(scene_dict)
+    result = get_planner("ompl:bitstar").plan(scene, 1.0, seed=0)
+    assert result.success and result.joint_path == [list(scene.start_joints)] and result.path_length_m == 0.0
+    assert check_plan(scene, result.joint_path).success

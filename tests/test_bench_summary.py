@@ -1,0 +1,103 @@
+"""The planner benchmark's summary on a small hand-made results file: every number computed by hand."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from bench.planners import _load_done, markdown_table, summarize, wilson_interval
+
+
+def _rec(planner, scene, *, checker_ok, length=0.0, t=1.0, straight=0.25, claimed=None, failure=None,
+         error=None, check_failure=None):
+    plan = None if error else {
+        "scene_id": scene, "planner": planner, "success": checker_ok if claimed is None else claimed,
+        "failure": failure, "joint_path": [[0.0] * 7], "planning_time_s": t}
+    return {"scene_id": scene, "planner": planner, "seed": 0, "budget_s": 2.0, "start_distance_m": straight,
+            "plan": plan, "error": error,
+            "check": {"success": checker_ok, "failure": check_failure, "message": "",
+                      "path_length_m": length}}
+
+
+RECORDS = [
+    # planner A: 3 checker successes (lengths 0.2, 0.4, 0.9; straight lines 0.1, 0.2, 0.3), 1 timeout
+    _rec("ompl:rrtconnect", "s0", checker_ok=True, length=0.9, t=2.0, straight=0.3),
+    _rec("ompl:rrtconnect", "s1", checker_ok=True, length=0.2, t=0.5, straight=0.1),
+    _rec("ompl:rrtconnect", "s2", checker_ok=False, t=1.5, straight=0.5, failure="timeout",
+         check_failure="not_at_target"),
+    _rec("ompl:rrtconnect", "s3", checker_ok=True, length=0.4, t=1.0, straight=0.2),
+    # planner B: one claimed success the checker rejects, one planner crash (no plan)
+    _rec("mine", "s0", checker_ok=False, claimed=True, length=0.3, t=0.7, check_failure="collision"),
+    _rec("mine", "s1", checker_ok=False, error="Traceback ...", check_failure="error"),
+]
+
+
+@pytest.fixture
+def results(tmp_path):
+    path = tmp_path / "results.jsonl"
+    # planner B first in the file: the summary still lists the OMPL baselines first
+    lines = [json.dumps(r) for r in RECORDS[4:] + RECORDS[:4]]
+    path.write_text("\n".join(lines) + "\n" + '{"scene_id": "s9", "plan', encoding="utf-8")  # truncated tail
+    return path
+
+
+def test_wilson_interval_by_hand():
+    # p = 3/4, n = 4, z = 1.959963984540054 (computed to 30 digits with decimal)
+    lo, hi = wilson_interval(3, 4)
+    assert lo == pytest.approx(0.300641842582401915, abs=1e-12)
+    assert hi == pytest.approx(0.954412739190299434, abs=1e-12)
+    lo, hi = wilson_interval(0, 2)
+    assert lo == pytest.approx(0.0, abs=1e-12) and hi == pytest.approx(0.657619772493346908, abs=1e-12)
+    lo, hi = wilson_interval(1, 2)
+    assert lo == pytest.approx(0.094531205734230730, abs=1e-12)
+    assert hi == pytest.approx(0.905468794265769270, abs=1e-12)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_summary_is_exact(results):
+    rows = summarize(results)
+    assert [r["planner"] for r in rows] == ["ompl:rrtconnect", "mine"]
+    a, b = rows
+
+    assert (a["n"], a["successes"], a["claimed_successes"], a["claimed_but_rejected"], a["errors"]) == (4, 3, 3, 0, 0)
+    assert a["success_rate"] == 0.75
+    assert a["success_ci_low"] == pytest.approx(0.300641842582401915, abs=1e-12)
+    assert a["success_ci_high"] == pytest.approx(0.954412739190299434, abs=1e-12)
+    # lengths on successes 0.2, 0.4, 0.9: median 0.4; linear quantiles q1 = 0.2 + 0.5*0.2, q3 = 0.4 + 0.5*0.5
+    assert a["length_median_m"] == pytest.approx(0.4)
+    assert a["length_q1_m"] == pytest.approx(0.3)
+    assert a["length_q3_m"] == pytest.approx(0.65)
+    assert a["length_iqr_m"] == pytest.approx(0.35)
+    # straight lines of the successful scenes 0.1, 0.2, 0.3 -> median 0.2; ratio 0.4 / 0.2
+    assert a["straight_median_m"] == pytest.approx(0.2)
+    assert a["length_ratio"] == pytest.approx(2.0)
+    # times of all attempts 0.5, 1.0, 1.5, 2.0: median 1.25, p95 at rank 2.85 -> 1.5 + 0.85*0.5
+    assert a["time_median_s"] == pytest.approx(1.25)
+    assert a["time_p95_s"] == pytest.approx(1.925)
+    assert a["failures"] == {"timeout": 1}
+
+    assert (b["n"], b["successes"], b["claimed_successes"], b["claimed_but_rejected"], b["errors"]) == (2, 0, 1, 1, 1)
+    assert b["success_rate"] == 0.0
+    assert b["success_ci_low"] == pytest.approx(0.0, abs=1e-12)
+    assert b["success_ci_high"] == pytest.approx(0.657619772493346908, abs=1e-12)
+    assert b["length_median_m"] is None and b["length_iqr_m"] is None and b["length_ratio"] is None
+    assert b["time_median_s"] == pytest.approx(0.7) and b["time_p95_s"] == pytest.approx(0.7)
+    assert b["failures"] == {"error": 1, "rejected:collision": 1}
+
+
+def test_markdown_table(results):
+    table = markdown_table(summarize(results)).splitlines()
+    assert len(table) == 4 and table[0].startswith("| planner |")
+    # p95 = 1.925 is 1.92499... in binary, so it prints as 1.92
+    assert table[2] == ("| ompl:rrtconnect | 4 | 75% [30, 95] | 0.400 [0.300, 0.650] | 2.00 | 1.25 / 1.92 "
+                        "| timeout 1 |")
+    assert table[3] == "| mine | 2 | 0% [0, 66] | — | — | 0.70 / 0.70 | error 1, rejected:collision 1 |"
+
+
+def test_resume_drops_truncated_line_and_refuses_other_budget(results):
+    done = _load_done(results, 2.0, 0)
+    assert done == {("s0", "ompl:rrtconnect"), ("s1", "ompl:rrtconnect"), ("s2", "ompl:rrtconnect"),
+                    ("s3", "ompl:rrtconnect"), ("s0", "mine"), ("s1", "mine")}
+    assert results.read_text(encoding="utf-8").count("\n") == 6  # the truncated line is gone
+    with pytest.raises(SystemExit):
+        _load_done(results, 5.0, 0)

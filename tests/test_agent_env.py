@@ -1,0 +1,147 @@
+"""The original agent's environment: observation, reward signs, rejection, termination, truncation, seeding."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from service.agent import observation as ob
+from service.agent.env import SUCCESS_BONUS, PickEnv
+from service.dataset.generator import generate_scene, scene_rng
+from service.scene.models import Scene
+
+
+@pytest.fixture(scope="module")
+def generated():
+    return generate_scene(scene_rng(0, "pytest-agent", 0), "simple", "pytest-agent-0")
+
+
+@pytest.fixture(scope="module")
+def scene(generated) -> Scene:
+    return generated.scene
+
+
+@pytest.fixture(scope="module")
+def env(scene):
+    e = PickEnv([scene], seed=0, max_steps=50)
+    yield e
+    e.close()
+
+
+def hold_action(obs: np.ndarray, dp=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """dp in T_k and "keep the current orientation" (the observation's own quaternion)."""
+    return np.concatenate([np.asarray(dp, np.float32), obs[ob.QUAT]]).astype(np.float32)
+
+
+def test_observation_shape_and_bounds(env):
+    rng = np.random.default_rng(0)
+    obs, info = env.reset()
+    assert obs.shape == (20,) and obs.dtype == np.float32
+    seen = [obs]
+    for _ in range(10):
+        obs, *_ = env.step(rng.uniform(-1, 1, 7).astype(np.float32))
+        seen.append(obs)
+    for o in seen:
+        assert np.all(o >= -1.0) and np.all(o <= 1.0), o
+        assert env.observation_space.contains(o)
+        assert math.isclose(float(np.linalg.norm(o[ob.QUAT])), 1.0, rel_tol=1e-5)
+        assert o[ob.QUAT][3] >= 0.0
+        assert math.isclose(float(np.linalg.norm(o[ob.VB2])), 1.0, rel_tol=1e-5)
+        assert o[ob.COLLISION] in (0.0, 1.0)
+    # the position in T_k is -(vector to k), rescaled; d matches it
+    p = ob.tool_pos_local(seen[-1])
+    assert math.isclose(math.tanh(float(np.linalg.norm(p)) / 0.1), float(seen[-1][ob.DIST]), abs_tol=1e-4)
+
+
+def test_action_to_world_and_degenerate_quaternion(env):
+    env.reset()
+    dp, q = ob.action_to_world(env.frame, np.array([2.0, 0, 0, 0, 0, 0, 0]))
+    np.testing.assert_allclose(dp, env.frame.rotation[:, 0], atol=1e-9)  # clipped to 1 along T_k's x
+    np.testing.assert_allclose(abs(float(np.dot(q, env.frame.quat_to_world(ob.CUT_QUAT_LOCAL)))), 1.0, atol=1e-9)
+    hold = np.array([0.0, 0.0, 0.0, 1.0])
+    _, q = ob.action_to_world(env.frame, np.zeros(7), hold=hold)
+    np.testing.assert_allclose(abs(float(np.dot(q, env.frame.quaternion))), 1.0, atol=1e-9)
+
+
+def test_reward_terms_are_penalties(env):
+    rng = np.random.default_rng(1)
+    env.reset()
+    for _ in range(15):
+        _, r, term, trunc, info = env.step(rng.uniform(-1, 1, 7).astype(np.float32))
+        t = info["terms"]
+        for name in ("distance", "pos", "traj", "collision", "valid"):
+            assert getattr(t, name) <= 0.0, name
+        assert math.isclose(r, t.total + (SUCCESS_BONUS if info["success"] else 0.0))
+        if term or trunc:
+            break
+
+
+def test_rejected_move_keeps_the_arm_and_costs_100(generated):
+    data = dict(generated.data, id="pytest-agent-wall")
+    probe = PickEnv([generated.scene], seed=0)
+    probe.reset()
+    p = probe.world.fk(probe.q).position
+    probe.close()
+    # a sphere 9 cm below the tool (which points down at the start): the second step down hits it
+    data["obstacles"] = list(data["obstacles"]) + [
+        {"kind": "sphere", "center": [float(p[0]), float(p[1]), float(p[2] - 0.09)], "radius": 0.03}]
+    env = PickEnv([Scene.model_validate(data)], seed=0)
+    obs, _ = env.reset()
+    down = env.frame.vector_to_local(np.array([0.0, 0.0, -1.0]))
+    statuses = []
+    for _ in range(4):
+        q_before = env.q.copy()
+        obs, r, term, trunc, info = env.step(hold_action(obs, down / np.abs(down).max()))
+        statuses.append(info["status"])
+        if info["status"] == "collision":
+            np.testing.assert_array_equal(env.q, q_before)
+            assert info["terms"].collision == -100.0 and info["terms"].traj == 0.0
+            assert r <= -100.0
+            assert obs[ob.COLLISION] == 1.0
+            assert not term and not trunc
+    env.close()
+    assert "collision" in statuses
+
+
+def test_terminates_on_success(env, generated):
+    obs, _ = env.reset(options={"start_q": generated.cutting_q})
+    obs, r, term, trunc, info = env.step(hold_action(obs))
+    assert info["status"] == "valid" and info["success"]
+    assert term and not trunc
+    assert r > SUCCESS_BONUS - 1.0
+
+
+def test_truncates_at_the_step_limit(scene):
+    env = PickEnv([scene], seed=0, max_steps=3)
+    obs, _ = env.reset()
+    flags = []
+    for _ in range(3):
+        obs, r, term, trunc, info = env.step(hold_action(obs))
+        flags.append((term, trunc))
+    env.close()
+    assert flags == [(False, False), (False, False), (False, True)]
+
+
+def test_seeded_reset_and_step_are_deterministic(scene, generated):
+    other = Scene.model_validate(dict(generated.data, id="pytest-agent-copy",
+                                      start_joints=list(np.asarray(scene.start_joints) + 0.02)))
+    runs = []
+    for _ in range(2):
+        env = PickEnv([scene, other], seed=7)
+        rng = np.random.default_rng(3)
+        trace = []
+        for _ in range(3):
+            obs, info = env.reset()
+            trace.append((info["scene_id"], obs.tobytes()))
+            for _ in range(3):
+                obs, r, *_ = env.step(rng.uniform(-1, 1, 7).astype(np.float32))
+                trace.append((obs.tobytes(), r))
+        env.close()
+        runs.append(trace)
+    assert runs[0] == runs[1]
+    env = PickEnv([scene, other], seed=0)
+    a = env.reset(seed=11)[0]
+    b = env.reset(seed=11)[0]
+    env.close()
+    np.testing.assert_array_equal(a, b)

@@ -186,6 +186,17 @@ class _Worker:
                 get_planner(name)
             except Exception as exc:  # reported when asked for
                 missing[name] = f"{type(exc).__name__}: {exc}"
+        if self.actor is not None:
+            for name in POLICY_PLANNERS:
+                with contextlib.suppress(Exception):  # reported when asked for
+                    self.planner(name)
+        # The first augment plan of a cold worker otherwise spends ~1 s of its budget opening the store and
+        # building the retrieval index. An unmigrated store is not an error here: the first retrieve retries.
+        from service.scene.robots import ROBOTS
+
+        for robot in ROBOTS:
+            with contextlib.suppress(Exception):
+                self.index(robot)
         return {"seconds": round(time.perf_counter() - t, 3), "planners_missing": missing}
 
     @property

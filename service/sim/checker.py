@@ -59,18 +59,16 @@ def check_plan(scene: Scene, joint_path: list[list[float]] | np.ndarray, delta: 
         if not spec.within_limits(q):
             return CheckResult(False, CheckFailure.joint_limits, f"waypoint {i} outside joint limits", 0.0)
     with World(scene) as world:
-        length = 0.0
-        prev = world.fk(path[0]).position
         if world.in_contact_exact(path[0]):
             return CheckResult(False, CheckFailure.collision, "waypoint 0 in contact", 0.0)
-        for i in range(1, len(path)):
-            for q in interpolate(path[i - 1], path[i], MOTION_RESOLUTION)[1:]:
-                if world.in_contact_exact(q):
-                    return CheckResult(False, CheckFailure.collision,
-                                       f"contact between waypoints {i - 1} and {i}", length)
-                pos = world.fk(q).position
-                length += float(np.linalg.norm(pos - prev))
-                prev = pos
+        length, prev = 0.0, world.fk(path[0]).position
+        for i, q in _checked_configurations(path):
+            if world.in_contact_exact(q):
+                return CheckResult(False, CheckFailure.collision, f"contact between waypoints {i - 1} and {i}",
+                                   length)
+            pos = world.fk(q).position
+            length += float(np.linalg.norm(pos - prev))
+            prev = pos
         pose = world.fk(path[-1])
     dist = float(np.linalg.norm(pose.position - scene.k))
     align = abs(float(np.dot(pose.z, scene.v_b1)))
@@ -89,9 +87,16 @@ def tool_path_length(world: World, joint_path: np.ndarray) -> float:
     if len(path) == 0:
         return 0.0
     length, prev = 0.0, world.fk(path[0]).position
-    for i in range(1, len(path)):
-        for q in interpolate(path[i - 1], path[i])[1:]:
-            pos = world.fk(q).position
-            length += float(np.linalg.norm(pos - prev))
-            prev = pos
+    for _, q in _checked_configurations(path):
+        pos = world.fk(q).position
+        length += float(np.linalg.norm(pos - prev))
+        prev = pos
     return length
+
+
+def _checked_configurations(path: np.ndarray):
+    """(i, q) for every configuration the checker visits after path[0]: the linear interpolation of
+    waypoints i-1 -> i at <= MOTION_RESOLUTION rad steps, each segment without its first point."""
+    for i in range(1, len(path)):
+        for q in interpolate(path[i - 1], path[i], MOTION_RESOLUTION)[1:]:
+            yield i, q

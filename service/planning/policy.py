@@ -57,8 +57,10 @@ from service.scene.models import Failure, PlanResult, Scene
 from service.sim.checker import tool_path_length
 from service.sim.world import ExecStatus, Execution, World
 
-MAX_STEPS = 50
-"""Default step limit of a plan (rejected moves count), the training episode length."""
+MAX_STEPS = 100
+"""Default step limit of a plan (rejected moves count). Twice the training episode length: on the
+`experience` split it lifted the original agent from 57 % to 63 % and the augment agent from 84 % to 90 %
+(the 2 s budget still bounds every plan)."""
 PATIENCE = 8
 """Consecutive rejected moves after which a plan gives up with the rejection's reason."""
 DEFAULT_MODEL = "models/actor.pt"

@@ -132,6 +132,11 @@ def similarity_study(args, scenes: list[Scene], base: list[Experience]) -> dict[
             rows.append(run_plan(augment, scene, args.budget, args.seed, "similarity", args.split, f"rank{rank}",
                                  experience=exp, similarity=sim))
         _progress(i, len(scenes), rows)
+    return {"rows": rows, "table": similarity_table(rows, args.ranks)}
+
+
+def similarity_table(rows: Sequence[PlanRow], ranks: Sequence[int]) -> dict[str, Any]:
+    """Success per similarity bin (with the bin's mean similarity) and per forced rank."""
     bins = []
     aug = [r for r in rows if r.planner == "augment"]
     for lo, hi in zip(BINS[:-1], BINS[1:]):
@@ -140,16 +145,18 @@ def similarity_study(args, scenes: list[Scene], base: list[Experience]) -> dict[
         # the original agent on the same (scene) population as this bin's plans
         ids = {r.scene_id for r in sel}
         o_rate, _ = _rate(r for r in rows if r.planner == "original" and r.scene_id in ids)
-        bins.append({"lo": lo, "hi": min(hi, 1.0), "n": n, "augment_success": rate, "original_success_same_scenes": o_rate})
+        bins.append({"lo": lo, "hi": min(hi, 1.0), "n": n,
+                     "similarity_mean": float(np.mean([r.similarity for r in sel])) if sel else None,
+                     "augment_success": rate, "original_success_same_scenes": o_rate})
     by_rank = []
-    for rank in args.ranks:
+    for rank in ranks:
         sel = [r for r in aug if r.setting == f"rank{rank}"]
         rate, n = _rate(sel)
         sims = [r.similarity for r in sel]
         by_rank.append({"rank": rank, "n": n, "success": rate,
                         "similarity_median": float(np.median(sims)) if sims else None})
     o_rate, o_n = _rate(r for r in rows if r.planner == "original")
-    return {"rows": rows, "table": {"bins": bins, "by_rank": by_rank, "original": {"success": o_rate, "n": o_n}}}
+    return {"bins": bins, "by_rank": by_rank, "original": {"success": o_rate, "n": o_n}}
 
 
 def base_size_study(args, scenes: list[Scene], base: list[Experience]) -> dict[str, Any]:
@@ -172,15 +179,36 @@ def base_size_study(args, scenes: list[Scene], base: list[Experience]) -> dict[s
             rows.append(run_plan(pl, scene, args.budget, args.seed, "base-size", args.split, f"size{size}",
                                  experience=exp, similarity=sim))
         _progress(i, len(scenes), rows)
+    return {"rows": rows, "table": base_size_table(rows, args.sizes)}
+
+
+def base_size_table(rows: Sequence[PlanRow], sizes: Sequence[int]) -> dict[str, Any]:
     table = []
-    for size in args.sizes:
+    for size in sizes:
         sel = [r for r in rows if r.setting == f"size{size}"]
         rate, n = _rate(sel)
         sims = [r.similarity for r in sel if r.similarity is not None]
         table.append({"size": size, "n": n, "success": rate,
                       "similarity_median": float(np.median(sims)) if sims else None})
     o_rate, o_n = _rate(r for r in rows if r.planner == "original")
-    return {"rows": rows, "table": {"sizes": table, "original": {"success": o_rate, "n": o_n}}}
+    return {"sizes": table, "original": {"success": o_rate, "n": o_n}}
+
+
+def read_rows(path: Path) -> list[PlanRow]:
+    """The rows of a study's CSV (as `write_rows` wrote them)."""
+    def conv(name: str, v: str):
+        typ = PlanRow.__dataclass_fields__[name].type
+        if v == "" and "None" in str(typ):
+            return None
+        if "bool" in str(typ):
+            return v == "True"
+        if "int" in str(typ):
+            return int(v)
+        if "float" in str(typ):
+            return float(v)
+        return v
+    with path.open(newline="") as f:
+        return [PlanRow(**{k: conv(k, v) for k, v in row.items()}) for row in csv.DictReader(f)]
 
 
 def _progress(i: int, n: int, rows: list[PlanRow]) -> None:
@@ -198,7 +226,7 @@ def plot(study: str, result: dict[str, Any], path: Path, title: str) -> None:
     fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=120)
     if study == "similarity":
         bins = [b for b in t["bins"] if b["n"] > 0]
-        x = [0.5 * (b["lo"] + b["hi"]) for b in bins]
+        x = [b["similarity_mean"] for b in bins]
         ax.plot(x, [100 * b["augment_success"] for b in bins], "o-", label="augment")
         for xi, b in zip(x, bins):
             ax.annotate(f"n={b['n']}", (xi, 100 * b["augment_success"]), textcoords="offset points",
@@ -239,22 +267,34 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--tau", type=float, default=None)
     ap.add_argument("--epsilon", type=int, default=None)
     ap.add_argument("--out", default=str(OUT))
+    ap.add_argument("--from-csv", action="store_true",
+                    help="recompute the table and plot from the study's existing CSV instead of planning")
     args = ap.parse_args(argv)
     args.overrides = {k: v for k, v in (("tau", args.tau), ("epsilon", args.epsilon)) if v is not None}
-    scenes = [load_scene(str(p)) for p in scene_paths(args.split, args.limit, args.scenes_root)]
-    base = load_base(args.base)
-    t0 = time.time()
-    print(f"{args.study}: {len(scenes)} scenes of {args.split}, base of {len(base)}", flush=True)
-    result = (similarity_study if args.study == "similarity" else base_size_study)(args, scenes, base)
     stem = Path(args.out) / f"{args.study.replace('-', '_')}_{args.split}"
-    write_rows(result["rows"], stem.with_suffix(".csv"))
-    settings = {k: v for k, v in vars(args).items() if k not in ("overrides",)}
-    settings.update(overrides=args.overrides, n_scenes=len(scenes), base_size=len(base),
-                    seconds=round(time.time() - t0, 1))
+    if args.from_csv:
+        rows = read_rows(stem.with_suffix(".csv"))
+        table = (similarity_table(rows, args.ranks) if args.study == "similarity"
+                 else base_size_table(rows, args.sizes))
+        result = {"rows": rows, "table": table}
+        old = json.loads(stem.with_suffix(".json").read_text()) if stem.with_suffix(".json").exists() else {}
+        settings = old.get("settings", {})
+        n_scenes = len({r.scene_id for r in rows})
+    else:
+        scenes = [load_scene(str(p)) for p in scene_paths(args.split, args.limit, args.scenes_root)]
+        base = load_base(args.base)
+        t0 = time.time()
+        print(f"{args.study}: {len(scenes)} scenes of {args.split}, base of {len(base)}", flush=True)
+        result = (similarity_study if args.study == "similarity" else base_size_study)(args, scenes, base)
+        write_rows(result["rows"], stem.with_suffix(".csv"))
+        settings = {k: v for k, v in vars(args).items() if k not in ("overrides",)}
+        settings.update(overrides=args.overrides, base_size=len(base), seconds=round(time.time() - t0, 1))
+        n_scenes = len(scenes)
+    settings["n_scenes"] = n_scenes
     stem.with_suffix(".json").write_text(json.dumps({"settings": settings, "table": result["table"]}, indent=2,
                                                     default=str) + "\n")
     title = (f"{'Success vs similarity (Fig. 5b)' if args.study == 'similarity' else 'Success vs base size'}"
-             f" - {args.split}, {len(scenes)} scenes, {args.budget:g} s")
+             f" - {args.split}, {n_scenes} scenes, {args.budget:g} s")
     plot(args.study, result, stem.with_suffix(".png"), title)
     print(json.dumps(result["table"], indent=1, default=str))
     print(f"wrote {stem}.csv/.json/.png")

@@ -42,7 +42,7 @@ from service.scene.frames import TargetFrame, scene_frame
 from service.scene.geometry import z_axis
 from service.scene.models import Scene, load_scene
 from service.sim.reward import cutting_angle, reward_terms
-from service.sim.world import ExecStatus, World
+from service.sim.world import ExecStatus, Execution, World
 
 MAX_STEPS = 50
 """Default episode length (steps, rejected moves included)."""
@@ -67,6 +67,18 @@ def step_reward(world: World, q_prev: np.ndarray, q: np.ndarray, status: ExecSta
     terms = reward_terms(d, alpha, np.asarray(q) - np.asarray(q_prev),
                          collision=status is ExecStatus.collision, invalid=status is ExecStatus.invalid_ik)
     return terms.total, {"d": d, "alpha": alpha, "terms": terms}
+
+
+def transition_reward(world: World, q: np.ndarray, ex: Execution, success_bonus: float = SUCCESS_BONUS
+                      ) -> tuple[float, bool, dict]:
+    """Reward of the executed move `ex` from configuration q, whether it reached the cutting pose, and the
+    terms: `step_reward` with the arm left at q for a rejected move, plus `success_bonus` on success.
+    The one scoring of a move, for training (`PickEnv.step`) and for fusion's candidates alike."""
+    q = np.asarray(q, float)
+    q_next = np.asarray(ex.q, float) if ex.valid else q
+    reward, info = step_reward(world, q, q_next, ex.status)
+    success = bool(ex.valid and world.is_cutting_pose(q_next))
+    return (reward + success_bonus if success else reward), success, info
 
 
 class PickEnv(gym.Env):
@@ -142,13 +154,9 @@ class PickEnv(gym.Env):
         assert self.world is not None, "call reset() first"
         dp, q_target = action_to_world(self.frame, action)
         ex = self.world.execute(self.q, dp, q_target, LAMBDA, GAMMA)
-        q_prev = self.q
+        reward, success, info = transition_reward(self.world, self.q, ex, self.success_bonus)
         if ex.valid:
             self.q = np.asarray(ex.q, float).copy()
-        reward, info = step_reward(self.world, q_prev, self.q, ex.status)
-        success = bool(ex.valid and self.world.is_cutting_pose(self.q))
-        if success:
-            reward += self.success_bonus
         self.steps += 1
         terminated = success
         truncated = (not terminated) and self.steps >= self.max_steps

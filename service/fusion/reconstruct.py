@@ -15,7 +15,7 @@ One step (`reconstruct_action`):
    actor's Gaussian, the paper's "SampleFrom pi_theta"), and a_E = (p_G - p_t, q_G) with (p_G, q_G) sampled from
    that cell's position and orientation GMMs (`experience_action`).
 3. Both are virtually executed from the current configuration and scored with the training environment's
-   reward (`transition_reward`, i.e. `service.agent.env.step_reward` plus the env's success bonus; a rejected
+   reward (`service.agent.env.transition_reward`, the same function `PickEnv.step` uses; a rejected
    move leaves the arm in place and costs -100 as in training).
 4. Fusion (`fuse`): p_mix = (w_theta p_theta + w_E p_E) / (w_theta + w_E) (Eq. 19-20) and
    q_mix = SLERP(q_theta, q_E, gamma = w_E / (w_theta + w_E)).
@@ -75,7 +75,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from service.agent.env import SUCCESS_BONUS, step_reward
+from service.agent.env import transition_reward
 from service.agent.observation import (COLLISION, GAMMA, LAMBDA, action_quat_local, action_to_world,
                                        canonical_quat)
 from service.experience.experience import Experience, RiskCell
@@ -269,26 +269,12 @@ def experience_action(cell: RiskCell, p_local: np.ndarray, rng: np.random.Genera
     return np.concatenate([dp, canonical_quat(q_G)])
 
 
-def transition_reward(world: World, q: np.ndarray, ex: Execution, success_bonus: float = SUCCESS_BONUS
-                      ) -> tuple[float, bool]:
-    """The training environment's reward of the move `ex` from configuration q, and whether it succeeded.
-
-    Exactly `PickEnv.step`: `step_reward(world, q_prev, q_next, status)` with q_next = q for a rejected move,
-    plus `success_bonus` when the move is valid and ends in the cutting pose.
-    """
-    q = np.asarray(q, float)
-    q_next = np.asarray(ex.q, float) if ex.valid else q
-    r, _ = step_reward(world, q, q_next, ex.status)
-    success = bool(ex.valid and world.is_cutting_pose(q_next))
-    return (r + success_bonus if success else r), success
-
-
 def evaluate_action(world: World, frame: TargetFrame, q: np.ndarray, action: np.ndarray, source: Source,
                     margin: float = 0.0, hold: np.ndarray | None = None) -> Candidate:
     """Virtually execute a 7-D T_k action from q exactly as the rollout would, and score it."""
     dp, q_target = action_to_world(frame, action, hold)
     ex = world.execute(q, dp, q_target, LAMBDA, GAMMA, margin=margin)
-    r, success = transition_reward(world, q, ex)
+    r, success, _ = transition_reward(world, q, ex)
     return Candidate(np.asarray(action, float), source, ex, r, success)
 
 

@@ -7,9 +7,7 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
-import uuid
 from pathlib import Path
 
 import pytest
@@ -17,15 +15,13 @@ import pytest
 pbc = pytest.importorskip("pickbrain_client")
 
 from pickbrain_client import Client, NotFoundError  # noqa: E402
-from sqlalchemy import create_engine, text  # noqa: E402
 
 from service.api.testing import ServiceProcess, cli_command  # noqa: E402
+from conftest import postgres_schema  # noqa: E402
 from test_api import TINY_EXPLORE, _recorded, experience_doc  # noqa: E402  (tests/ is on sys.path under pytest)
 
 pytestmark = pytest.mark.postgres
 
-PG_HOST, PG_PORT = "127.0.0.1", 5432
-PG_URL = f"postgresql+psycopg://postgres@{PG_HOST}:{PG_PORT}/test"
 FIXTURE = Path(__file__).parent / "fixtures" / "orchard-0042.json"
 ROBOT_KEY, ADMIN_KEY = "rk-pg-robot", "ak-pg-admin"
 
@@ -37,20 +33,8 @@ def _cli(*args: str, env: dict) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def pg_schema():
-    try:
-        socket.create_connection((PG_HOST, PG_PORT), timeout=1.0).close()
-    except OSError as exc:
-        pytest.skip(f"PostgreSQL not reachable at {PG_HOST}:{PG_PORT} ({exc})")
-    schema = f"pb_api_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(PG_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
-    try:
-        yield f"{PG_URL}?options=-csearch_path%3D{schema}"
-    finally:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
-        admin.dispose()
+    with postgres_schema("pb_api") as url:
+        yield url
 
 
 @pytest.fixture(scope="module")

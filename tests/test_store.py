@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import socket
 import uuid
 from datetime import UTC
 from pathlib import Path
@@ -17,24 +16,15 @@ from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
-from sqlalchemy import create_engine, event, func, inspect, select, text
+from sqlalchemy import event, func, inspect, select, text
 
+from conftest import postgres_schema  # tests/ is on sys.path under pytest
 from service.store import repository as repo
 from service.store.db import alembic_config, make_engine, make_session_factory, migrations_at_head, upgrade
 from service.store.models import ApiKey, Base, Experience
 
-PG_HOST, PG_PORT = "127.0.0.1", 5432
-PG_URL = f"postgresql+psycopg://postgres@{PG_HOST}:{PG_PORT}/test"
 TABLES = {"experiences", "scenes", "plans", "api_keys", "jobs"}
 REPO_ROOT = Path(__file__).resolve().parents[1]
-
-
-def _postgres_unreachable() -> str | None:
-    try:
-        socket.create_connection((PG_HOST, PG_PORT), timeout=1.0).close()
-    except OSError as exc:
-        return f"PostgreSQL not reachable at {PG_HOST}:{PG_PORT} ({exc})"
-    return None
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)])
@@ -42,20 +32,8 @@ def db_url(request, tmp_path):
     if request.param == "sqlite":
         yield f"sqlite:///{tmp_path / 'store.db'}"
         return
-    reason = _postgres_unreachable()
-    if reason:
-        pytest.skip(reason)
-    # A schema per test, reached through search_path, so the migrations run on a really empty database.
-    schema = f"pb_test_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(PG_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
-    try:
-        yield f"{PG_URL}?options=-csearch_path%3D{schema}"
-    finally:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
-        admin.dispose()
+    with postgres_schema("pb_test") as url:
+        yield url
 
 
 @pytest.fixture

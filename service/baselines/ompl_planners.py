@@ -47,12 +47,13 @@ Problem set-up, identical for every algorithm:
   configurations (the simplifier subdivides and smooths segments) and the shortest verified candidate
   (simplified or raw) is returned; `details["simplified"]` says which.
 - **Budget**: the search gets OMPL's timed termination condition (the budget left after goal sampling,
-  less `simplify_fraction` for anytime planners); in addition the validity callbacks raise `_Abort` at
-  the deadline (during simplification: at the deadline less the verification estimate). nanobind carries
+  less `simplify_fraction` for anytime planners), ending `end_reserve_s` before the deadline; in addition the
+  validity callbacks raise `_Abort` at that end (during simplification: at the end less the verification
+  estimate). nanobind carries
   it through OMPL's C++ frames, so an overrunning simplifier and a planner that ignores its termination
   condition (AORRTC often does: 36 of its 100 test-complex searches) both stop (`details["aborted"]`); a
   solution the aborted planner had already reported is still used if it passes re-verification (34 of
-  those 36 did, 2 did not), else the plan is a `timeout`. What runs after the deadline is the
+  those 36 did, 2 did not), else the plan is a `timeout`. What runs after that end is the
   re-verification of the path (tens of ms) and, outside `planning_time_s`, the tool path.
 - **AORRTC workaround**: OMPL 2.0.1's AORRTC returns a zero-length goal-to-goal path, or loops, when the
   start connects straight to a goal (ompl/ompl#1420; fix pending in #1471). Its straight-line check is
@@ -129,6 +130,10 @@ class OmplOptions:
     simplify: bool = True
     simplify_fraction: float = 0.1
     """Share of the budget reserved for simplification when an anytime planner would use it all."""
+    end_reserve_s: float = 0.1
+    """Search and simplification end this long before the deadline: the re-verification of the path and the
+    tool path run after them (30-150 ms on this 2-core machine at load 2; with the search running to the
+    deadline, 7 of 300 OMPL plans on v2 test-complex came back past the harness's budget + 50 ms)."""
     stop_on_first: bool = False
     """Stop anytime planners at their first exact solution (tests use it with a generous budget)."""
     range: float | None = None
@@ -513,6 +518,7 @@ class OmplPlanner:
         deadline = t0 + budget_s
         ob, og, ou = _ompl()
         opts = self.options
+        end = deadline - min(opts.end_reserve_s, 0.5 * budget_s)  # the search's and simplifier's deadline
         timing: dict[str, float] = {}
         details: dict[str, Any] = {"algorithm": self.algorithm, "options": asdict(opts),
                                    "ompl_seed": int(seed) + 1, "simplified": False}
@@ -532,10 +538,10 @@ class OmplPlanner:
             return fail(Failure.collision, "start configuration in collision")
         details["margin_m"] = world.margin
         counters = {"states": 0, "motions": 0, "motion_states": 0}
-        # Past `abort_at[0]` the validity callbacks raise _Abort: at the deadline during the search
+        # Past `abort_at[0]` the validity callbacks raise _Abort: at `end` during the search
         # (OMPL's own termination condition comes first; this stops a planner that ignores it, see
         # _Abort), before the verification reserve during simplification.
-        abort_at = [deadline]
+        abort_at = [end]
 
         def valid_q(q: np.ndarray) -> bool:
             return bool(np.all(q >= lo) and np.all(q <= hi)) and not world.in_collision(q)
@@ -579,7 +585,7 @@ class OmplPlanner:
             # straight-line check here: the shortest collision-free straight motion to a goal.
             t_direct = time.perf_counter()
             for q in sorted(gs.goals, key=lambda g: float(np.linalg.norm(g - start))):
-                if time.perf_counter() >= deadline:
+                if time.perf_counter() >= end:
                     break
                 if motion_valid(start, q):
                     raw_path = np.stack([start, q])
@@ -648,7 +654,7 @@ class OmplPlanner:
 
             # -- search ------------------------------------------------------------------------
             reserve = opts.simplify_fraction * budget_s if (opts.simplify and self.anytime) else 0.0
-            solve_s = deadline - time.perf_counter() - reserve
+            solve_s = end - time.perf_counter() - reserve
             if solve_s <= 0.0:
                 return fail(Failure.timeout, "budget spent before the search could start")
             ptc = ob.timedPlannerTerminationCondition(float(solve_s))
@@ -694,9 +700,9 @@ class OmplPlanner:
         verify_est = per_state * _checked_states(raw_path, opts.resolution)
         candidates = [("raw", raw_path)]
         if opts.simplify and ss is not None:
-            remaining = deadline - verify_est - time.perf_counter()
+            remaining = end - verify_est - time.perf_counter()
             if remaining > 0.01:
-                abort_at[0] = deadline - verify_est
+                abort_at[0] = end - verify_est
                 t_simp = time.perf_counter()
                 try:
                     ss.simplifySolution(float(remaining))

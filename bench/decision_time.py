@@ -64,7 +64,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name, chooser in (("original", policy_chooser(policy)),
                               ("augment", augment_chooser(policy, experience, augment.params))):
             samples: list[tuple[float, object]] = []
-            PolicyRollout(chooser, name, on_step=lambda dt, d: samples.append((dt, d))).run(
+            PolicyRollout(chooser, name, on_step=lambda dt, d: samples.append((dt, d)), fan=policy.fan).run(
                 scene, context.world(scene), args.budget, args.seed)
             for i, (dt, decision) in enumerate(samples):
                 rows.append({"planner": name, "scene_id": scene.id, "step": i, "seconds": dt,

@@ -145,3 +145,40 @@ def test_seeded_reset_and_step_are_deterministic(scene, generated):
     b = env.reset(seed=11)[0]
     env.close()
     np.testing.assert_array_equal(a, b)
+
+
+def test_fan_extends_the_observation_without_changing_the_first_20(scene, env):
+    from service.scene.frames import scene_frame
+
+    fan_env = PickEnv([scene], seed=0, max_steps=50, fan=True)
+    try:
+        a, _ = env.reset(seed=3)
+        b, _ = fan_env.reset(seed=3)
+        assert b.shape == (ob.EXT_OBS_DIM,) and fan_env.observation_space.contains(b)
+        expected_fan = ob.fan_features(scene, scene_frame(scene))
+        rng = np.random.default_rng(1)
+        for _ in range(5):
+            assert np.array_equal(a, b[: ob.OBS_DIM]) and np.array_equal(b[ob.FAN], expected_fan)
+            action = rng.uniform(-1, 1, 7).astype(np.float32)
+            a, *_ = env.step(action)
+            b, *_ = fan_env.step(action)
+    finally:
+        fan_env.close()
+
+
+def test_planners_feed_the_fan_to_an_actor_trained_with_it(scene, tmp_path):
+    import torch
+
+    from service.agent.policy import Actor, save_actor
+    from service.planning.context import PlanContext
+    from service.planning.policy import OriginalPlanner
+
+    torch.manual_seed(0)
+    path, _ = save_actor(Actor(ob.EXT_OBS_DIM), tmp_path / "fan-actor.pt")
+    context = PlanContext.local(str(path))
+    assert context.policy().fan
+    planner = OriginalPlanner(max_steps=5)
+    planner.warm_up(scene, context)
+    result = planner.plan(scene, budget_s=5.0, seed=0, context=context)
+    # a 20-D observation would not even pass the first layer; five steps (patience is 8) or a success
+    assert result.steps == 5 or result.success

@@ -177,3 +177,17 @@ def test_features_dict_is_json_ready():
     d = F.compute_features(make_scene()).to_dict()
     json.dumps(d)
     assert d["d_ave"] is None and len(d["hu"]) == 7 and len(d["grid"]) == F.M_GRID
+
+
+def test_clearance_fan_measures_free_length_along_each_approach():
+    # T_k of the helper scene: azimuth 0 = world -x, azimuth 90 deg = world +y, height + = world -z.
+    sphere = {"kind": "sphere", "center": [0.44, 0.0, 0.5], "radius": 0.01}          # 6 cm along azimuth 0
+    wire = {"kind": "capsule", "a": [0.3, 0.073, 0.5], "b": [0.7, 0.073, 0.5], "radius": 0.001}  # thin, 7.3 cm at 90 deg
+    fan = F.clearance_fan(make_scene([sphere, wire])).reshape(len(F.FAN_HEIGHTS), F.FAN_AZIMUTHS)
+    mid = F.FAN_HEIGHTS.index(0.0)
+    assert fan[mid, 0] == pytest.approx(0.04)       # surface at 5 cm, inflated by FAN_STEP / 2
+    assert fan[mid, 3] == pytest.approx(0.06)       # a 1 mm wire does not slip between the 1 cm samples
+    assert fan[mid, 6] == pytest.approx(F.FAN_RANGE)  # away from the robot: free
+    assert fan[0, 0] == pytest.approx(F.FAN_RANGE) and fan[2, 0] == pytest.approx(F.FAN_RANGE)  # 3 cm above/below
+    assert np.all((fan >= 0) & (fan <= F.FAN_RANGE))
+    assert np.array_equal(F.clearance_fan(make_scene()), np.full(F.FAN_AZIMUTHS * len(F.FAN_HEIGHTS), F.FAN_RANGE))

@@ -15,7 +15,14 @@ index       size  content
 15          1     alpha: (alpha - pi/2) / (pi/2), alpha = angle(z_tool, v_b1); 0 is the ideal cutting angle
 16:19       3     v_b2 (main branch direction) in T_k
 19          1     collision: 1 if the previous move was rejected (collision, or no valid IK), else 0
+20:56       36    optional clearance fan (an actor with obs_dim EXT_OBS_DIM): 2 free / FAN_RANGE - 1 per ray
+                  of `service.scene.features.clearance_fan`, which depends on the scene only
 ==========  ====  ==========================================================================================
+
+The clearance fan is an optional deviation from the paper's 20-D observation (docs/agent-v2.md §4, §6): the
+demonstrator chooses its cutting approach by the clearance around k, which the 20 values do not show. At the
+behaviour-cloning stage it did not help, so the shipped actor observes the 20 values only. The fan depends on
+the scene alone and is computed once per scene.
 
 Action (7,) in T_k: dp = action[0:3] is a displacement clipped to [-1, 1]^3 and scaled by LAMBDA
 (p' = p + LAMBDA dp); action[3:7] is a target orientation in T_k, normalised here and reached by SLERP
@@ -28,11 +35,14 @@ import math
 
 import numpy as np
 
+from service.scene.features import FAN_AZIMUTHS, FAN_HEIGHTS, FAN_RANGE, clearance_fan
 from service.scene.frames import TargetFrame
 from service.scene.geometry import normalize, z_axis
 from service.sim.reward import D_NORM, cutting_angle
 
 OBS_DIM = 20
+FAN_DIM = FAN_AZIMUTHS * len(FAN_HEIGHTS)
+EXT_OBS_DIM = OBS_DIM + FAN_DIM
 ACT_DIM = 7
 
 LAMBDA = 0.03
@@ -52,6 +62,7 @@ DIST = 14
 ALPHA = 15
 VB2 = slice(16, 19)
 COLLISION = 19
+FAN = slice(OBS_DIM, EXT_OBS_DIM)
 
 CUT_QUAT_LOCAL = np.array([0.0, -math.sqrt(0.5), 0.0, math.sqrt(0.5)])
 """Nominal cutting orientation in T_k: a -90 deg turn about T_k's y, so z_tool = -x (orthogonal to v_b1,
@@ -64,8 +75,20 @@ def canonical_quat(q: np.ndarray) -> np.ndarray:
     return -q if q[3] < 0 else q
 
 
-def observe(world, q: np.ndarray, collision: bool, frame: TargetFrame | None = None) -> np.ndarray:
-    """The 20-D observation at configuration q of `world`'s scene (table in the module docstring).
+def obs_dim(fan: bool) -> int:
+    """Length of the observation with or without the clearance fan."""
+    return EXT_OBS_DIM if fan else OBS_DIM
+
+
+def fan_features(scene, frame: TargetFrame) -> np.ndarray:
+    """(FAN_DIM,) float32 in [-1, 1]: the scene's clearance fan as observed (1 = free over FAN_RANGE)."""
+    return (2.0 * clearance_fan(scene, frame) / FAN_RANGE - 1.0).astype(np.float32)
+
+
+def observe(world, q: np.ndarray, collision: bool, frame: TargetFrame | None = None,
+            fan: np.ndarray | None = None) -> np.ndarray:
+    """The observation at configuration q of `world`'s scene (table in the module docstring): (20,), or
+    (EXT_OBS_DIM,) when `fan` (the scene's `fan_features`, computed once per scene) is given.
 
     `frame` may be passed to skip recomputing T_k (it is `scene_frame(world.scene)`).
     """
@@ -81,7 +104,7 @@ def observe(world, q: np.ndarray, collision: bool, frame: TargetFrame | None = N
     q_local = canonical_quat(frame.quat_to_local(pose.quaternion))
     d = float(np.linalg.norm(pose.position - scene.k))
     alpha = cutting_angle(z_axis(pose.quaternion), scene.v_b1)
-    obs = np.empty(OBS_DIM, dtype=np.float32)
+    obs = np.empty(OBS_DIM if fan is None else EXT_OBS_DIM, dtype=np.float32)
     obs[JOINTS] = 2.0 * (q - lo) / (hi - lo) - 1.0
     obs[POS] = np.clip(p_local / POS_SCALE, -1.0, 1.0)
     obs[QUAT] = q_local
@@ -89,6 +112,8 @@ def observe(world, q: np.ndarray, collision: bool, frame: TargetFrame | None = N
     obs[ALPHA] = (alpha - math.pi / 2) / (math.pi / 2)
     obs[VB2] = frame.vector_to_local(scene.v_b2)
     obs[COLLISION] = 1.0 if collision else 0.0
+    if fan is not None:
+        obs[FAN] = fan
     return obs
 
 

@@ -83,6 +83,11 @@ class ActorPolicy:
         self._logstd = (actor.fc_logstd.weight.detach().numpy().astype(np.float64),
                         actor.fc_logstd.bias.detach().numpy().astype(np.float64))
 
+    @property
+    def fan(self) -> bool:
+        """The actor observes the scene's clearance fan (`service.agent.observation`, EXT_OBS_DIM inputs)."""
+        return self.actor.obs_dim == ob.EXT_OBS_DIM
+
     def distribution(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(obs_dim,) -> (mean, std) of the pre-tanh Gaussian. Plain NumPy: a 256x256 MLP forward pass costs
         ~20 us this way against ~100 us through torch's per-call overhead."""

@@ -8,7 +8,7 @@ Exploration aids (method decisions §2b; a plain SAC probe had 0% success after 
    every training scene. With `approach_choice` (the default) the demonstrator first chooses each scene's
    cutting approach around v_b1 by clearance and reachability (`scripted.choose_approach`, once per scene,
    cached in the worker; method decisions §2c); without it, every scene gets the fixed -x approach of T_k
-   that the shipped actor was trained with. All these transitions fill a separate demo buffer; each update
+   that the v1 actor (models/actor-v1.pt) was trained with. All these transitions fill a separate demo buffer; each update
    batch draws `demo_ratio` of its samples from it and the rest from the agent's own replay buffer.
 2. Behaviour-cloning warm start: `bc_steps` actor updates of mean-squared error between tanh(mean) and
    the scripted action on every demo state (noisy passes included, labelled with the scripted action at
@@ -63,7 +63,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from service.agent.observation import ACT_DIM, OBS_DIM
+from service.agent.observation import ACT_DIM, OBS_DIM, obs_dim
 from service.agent.policy import Actor, ActorPolicy, save_actor
 from service.agent.scripted import Approach, choose_approach, scripted_action
 
@@ -127,7 +127,9 @@ class Args:
     """std of the Gaussian noise added to the scripted actions in noisy passes"""
     approach_choice: bool = True
     """the demonstrator chooses each scene's cutting approach (scripted.choose_approach); off: the fixed -x
-    approach of T_k (the shipped actor's run)"""
+    approach of T_k (the v1 actor's run, models/actor-v1.pt)"""
+    fan: bool = False
+    """observe the scene's clearance fan too (56-D instead of the paper's 20-D; docs/agent-v2.md §4)"""
     demo_ratio: float = 0.25
     """share of every update batch drawn from the demo buffer"""
     bc_steps: int = 5000
@@ -157,10 +159,10 @@ class Args:
 # -- networks ---------------------------------------------------------------------------------------------
 
 class SoftQNetwork(nn.Module):
-    def __init__(self, hidden: tuple[int, ...] = (256, 256)):
+    def __init__(self, hidden: tuple[int, ...] = (256, 256), observation_dim: int = OBS_DIM):
         super().__init__()
         layers: list[nn.Module] = []
-        width = OBS_DIM + ACT_DIM
+        width = observation_dim + ACT_DIM
         for h in hidden:
             layers += [nn.Linear(width, h), nn.ReLU()]
             width = h
@@ -175,10 +177,10 @@ class ReplayBuffer:
     """Ring buffer of (obs, action, reward, next_obs, done, expert) in NumPy; `done` = terminated (truncation
     bootstraps); `expert` = the scripted policy's action at obs (the BC label)."""
 
-    def __init__(self, capacity: int):
+    def __init__(self, capacity: int, observation_dim: int = OBS_DIM):
         self.capacity = int(capacity)
-        self.obs = np.zeros((self.capacity, OBS_DIM), np.float32)
-        self.next_obs = np.zeros((self.capacity, OBS_DIM), np.float32)
+        self.obs = np.zeros((self.capacity, observation_dim), np.float32)
+        self.next_obs = np.zeros((self.capacity, observation_dim), np.float32)
         self.act = np.zeros((self.capacity, ACT_DIM), np.float32)
         self.rew = np.zeros((self.capacity, 1), np.float32)
         self.done = np.zeros((self.capacity, 1), np.float32)
@@ -208,7 +210,7 @@ class ReplayBuffer:
 
     @classmethod
     def from_state(cls, st: dict, capacity: int | None = None) -> "ReplayBuffer":
-        buf = cls(capacity or st["capacity"])
+        buf = cls(capacity or st["capacity"], st["obs"].shape[1])
         n = len(st["obs"])
         for k in cls.FIELDS:
             getattr(buf, k)[:n] = st[k]
@@ -234,7 +236,8 @@ def _run_episode(env, policy_fn, expert_fn, options=None) -> tuple[dict, bool, i
             return {k: np.asarray(v, np.float32) for k, v in rows.items()}, bool(term), len(rows["rew"])
 
 
-def _worker(rank: int, conn, scenes_dir: str, seed: int, max_steps: int, approach_choice: bool = True) -> None:
+def _worker(rank: int, conn, scenes_dir: str, seed: int, max_steps: int, approach_choice: bool = True,
+            fan: bool = False) -> None:
     """Environment process: answers ("step", a), ("obs", None), ("demos", spec), ("eval", spec), ("close", None).
 
     Episodes reset automatically: a step that ends one reports it in "episode" and the next episode's
@@ -243,7 +246,7 @@ def _worker(rank: int, conn, scenes_dir: str, seed: int, max_steps: int, approac
     torch.set_num_threads(1)
     from service.agent.env import PickEnv, load_scenes
 
-    env = PickEnv(load_scenes(scenes_dir), seed=seed + 1000 * rank, max_steps=max_steps)
+    env = PickEnv(load_scenes(scenes_dir), seed=seed + 1000 * rank, max_steps=max_steps, fan=fan)
     rng = np.random.default_rng(seed + 1000 * rank + 1)
     approaches: dict[str, Approach] = {}
 
@@ -310,9 +313,10 @@ def _evaluate(spec: dict) -> list[dict]:
     from service.sim.checker import check_plan
     from service.sim.world import PLANNING
 
-    actor = Actor(OBS_DIM, ACT_DIM, tuple(spec["hidden"]))
+    actor = Actor(spec["obs_dim"], ACT_DIM, tuple(spec["hidden"]))
     actor.load_state_dict(spec["state_dict"])
-    rollout = PolicyRollout(policy_chooser(ActorPolicy(actor)), "original", spec["max_steps"])
+    policy = ActorPolicy(actor)
+    rollout = PolicyRollout(policy_chooser(policy), "original", spec["max_steps"], fan=policy.fan)
     out = []
     for tag, path in spec["scenes"]:
         scene = load_scene(path)
@@ -326,12 +330,13 @@ def _evaluate(spec: dict) -> list[dict]:
 class Workers:
     """The environment processes (spawned: no simulator state or threads are forked)."""
 
-    def __init__(self, n: int, scenes_dir: str, seed: int, max_steps: int, approach_choice: bool = True):
+    def __init__(self, n: int, scenes_dir: str, seed: int, max_steps: int, approach_choice: bool = True,
+                 fan: bool = False):
         ctx = mp.get_context("spawn")
         self.conns, self.procs = [], []
         for rank in range(n):
             parent, child = ctx.Pipe()
-            p = ctx.Process(target=_worker, args=(rank, child, scenes_dir, seed, max_steps, approach_choice),
+            p = ctx.Process(target=_worker, args=(rank, child, scenes_dir, seed, max_steps, approach_choice, fan),
                             daemon=True)
             p.start()
             child.close()
@@ -414,9 +419,10 @@ def train(args: Args, resume: str | None = None) -> Path:
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
 
-    actor = Actor(OBS_DIM, ACT_DIM, args.hidden)
-    qf1, qf2 = SoftQNetwork(args.hidden), SoftQNetwork(args.hidden)
-    qf1_target, qf2_target = SoftQNetwork(args.hidden), SoftQNetwork(args.hidden)
+    observation_dim = obs_dim(args.fan)
+    actor = Actor(observation_dim, ACT_DIM, args.hidden)
+    qf1, qf2 = SoftQNetwork(args.hidden, observation_dim), SoftQNetwork(args.hidden, observation_dim)
+    qf1_target, qf2_target = SoftQNetwork(args.hidden, observation_dim), SoftQNetwork(args.hidden, observation_dim)
     qf1_target.load_state_dict(qf1.state_dict())
     qf2_target.load_state_dict(qf2.state_dict())
     q_optimizer = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
@@ -428,7 +434,7 @@ def train(args: Args, resume: str | None = None) -> Path:
     counters = {"episodes": 0, "global_step": 0, "updates": 0, "wall_s": 0.0, "best_val": -1.0,
                 "recent": [], "scripted_train_success": None}
     qf_losses: list[float] = []  # every critic loss of this process (warm-up included), for summary.json
-    rb = ReplayBuffer(args.buffer_size)
+    rb = ReplayBuffer(args.buffer_size, observation_dim)
     demo_rb: ReplayBuffer | None = None
     if resume:
         ck = torch.load(resume, map_location="cpu", weights_only=False)
@@ -456,7 +462,7 @@ def train(args: Args, resume: str | None = None) -> Path:
     (run_dir / "args.json").write_text(json.dumps(asdict(args), indent=2) + "\n")
 
     workers = Workers(args.num_envs, args.scenes, args.seed + counters["episodes"], args.max_steps,
-                      args.approach_choice)
+                      args.approach_choice, args.fan)
     t_start = time.monotonic()
     wall0 = counters["wall_s"]
 
@@ -474,7 +480,7 @@ def train(args: Args, resume: str | None = None) -> Path:
             demo = {k: np.concatenate([r["batch"][k] for r in res]) for k in res[0]["batch"]}
             clean = [ok for r in res for _, ok in r["clean"]]
             counters["scripted_train_success"] = float(np.mean(clean))
-            demo_rb = ReplayBuffer(len(demo["rew"]))
+            demo_rb = ReplayBuffer(len(demo["rew"]), observation_dim)
             demo_rb.add_batch(demo)
             bc_obs, bc_act = torch.as_tensor(demo["obs"]), torch.as_tensor(demo["expert"])
             thetas = np.degrees(np.abs([t for r in res for t in r["thetas"]]))
@@ -585,7 +591,8 @@ def train(args: Args, resume: str | None = None) -> Path:
 
         def evaluate() -> dict:
             files = eval_files + val_files
-            spec = {"hidden": list(args.hidden), "max_steps": args.max_steps, "budget_s": args.eval_budget_s,
+            spec = {"hidden": list(args.hidden), "obs_dim": observation_dim, "max_steps": args.max_steps,
+                    "budget_s": args.eval_budget_s,
                     "seed": args.seed, "state_dict": {k: v.clone() for k, v in actor.state_dict().items()}}
             workers.send([("eval", spec | {"scenes": files[r::args.num_envs]}) for r in range(args.num_envs)])
             rows = [row for part in workers.recv() for row in part]
@@ -697,7 +704,7 @@ def export(checkpoint: str, out: str = "models/actor.pt") -> tuple[Path, Path]:
     ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
     if "actor" in ck:
         hidden = tuple(ck["args"]["hidden"])
-        actor = Actor(OBS_DIM, ACT_DIM, hidden)
+        actor = Actor(obs_dim(ck["args"].get("fan", False)), ACT_DIM, hidden)
         actor.load_state_dict(ck["actor"])
         c = ck["counters"]
         extra = {"episodes": c["episodes"], "env_steps": c["global_step"], "seed": ck["args"]["seed"],

@@ -1,15 +1,15 @@
 """`pickbrain train`: train the original agent with SAC (`service.agent.sac`), or export a trained actor.
 
     pickbrain train --episodes 6000 --seed 1 --run sac-s1            # writes runs/train/sac-s1/
-    pickbrain train --run sac-v2-s1 --scenes data/scenes-v2/train \
-        --eval-sets data/scenes-v2/test-simple data/scenes-v2/test-complex \
-        --val-sets data/scenes-v2/train data/scenes-v2/experience    # the v2 split (issue 11)
+    pickbrain train --run sac-v2-s1 --scenes data/scenes-v2/train --eval-scenes 25 \
+        --eval-sets data/scenes-v2/train data/scenes-v2/experience \
+        --val-sets data/scenes-v2/train data/scenes-v2/experience    # the shipped actor's run (models/MODEL_CARD.md)
     pickbrain train --episodes 6000 --run sac-s1 --resume runs/train/sac-s1/ckpt-01200.pt
     pickbrain train --export runs/train/sac-s1/best-actor.pt -o models/actor.pt
 
 Every field of `service.agent.sac.Args` is a flag (underscores as dashes; booleans also as --no-...);
 `--help` lists them with their defaults. `--scenes` is the training split (demonstrations and episodes);
-`--no-approach-choice` gives the demonstrator the fixed -x approach of the shipped actor's run.
+`--no-approach-choice` gives the demonstrator the fixed -x approach of the v1 actor's run (models/actor-v1.pt).
 """
 from __future__ import annotations
 

@@ -58,7 +58,7 @@ the *other* 99 (leave-one-out), 2 s budget, seed 0, checker-judged successes out
         TAU 0.1 / 0.25 / 1.0  (EPSILON 4):    80 / 78 / 75
         EPSILON 2 / 4 / 8     (TAU 0.25):     73 / 78 / 79
         tell_policy on / off:                 70 / 77
-    actor of episode 2800, the shipped models/actor.pt (original agent 57):
+    actor of episode 2800 of the old split, now models/actor-v1.pt (original agent 57):
         tell_policy on / off:                 80 / 84
     policy_first (keep a valid a_theta): 24 vs 26 of the first 40 scenes (episode-1200 actor), not adopted
 

@@ -20,6 +20,10 @@ What is computed, for a scene with operation point k and target frame T_k (`serv
   as `-sign(h) * log10(|h| + HU_EPS)`. `HU_EPS` = 1e-12 keeps an empty grid (all moments 0 -> all 0) and
   vanishing moments finite and bounded by 12 in magnitude; moments below ~1e-12 are noise for a
   31 x 31 binary grid anyway.
+- **Clearance fan** (this project's observation extension, `service.agent.observation`; not in the paper):
+  free length along `FAN_AZIMUTHS` x `len(FAN_HEIGHTS)` rays that leave the axis of v_b1 near k
+  orthogonally to it, i.e. along the cutting approaches the demonstrator chooses among. Sampled every
+  `FAN_STEP` against obstacles inflated by FAN_STEP / 2, so a thin wire cannot slip between two samples.
 - **Complexity rule** (§2): complex iff `p_obs > P_THRESHOLD and d_ave < GAMMA_THRESHOLD`.
 
 Constants (chosen against the procedural generator `service.dataset.generator`, whose simple regime keeps
@@ -64,6 +68,14 @@ cells are the main branch's intrusion into Z0 (top rows, above k) and far clutte
 probe batch they averaged 15.4-18.3 (or none: inf) against 11.1-14.3 for complex scenes, and gamma is
 the midpoint of that gap."""
 HU_EPS = 1e-12
+FAN_AZIMUTHS = 12
+"""Rays per height of the clearance fan, every 360 / 12 = 30 deg about v_b1 from T_k x (toward the robot)."""
+FAN_HEIGHTS = (-0.03, 0.0, 0.03)
+"""Heights (m) along v_b1 of the fan's ray origins: the hand is ~5 cm tall along the peduncle."""
+FAN_RANGE = 0.15
+"""Ray length (m): the last 15 cm of an approach, where the hand is inside the clutter around k."""
+FAN_STEP = 0.01
+"""Sample spacing (m) along a ray."""
 """Additive epsilon of the log-scaled Hu moments (see the module docstring)."""
 
 
@@ -334,3 +346,40 @@ def compute_features(scene) -> SceneFeatures:
     return SceneFeatures(p_obs=p_obs, grid=grid, d_ave=d_ave, hu=hu_moments(grid),
                          v_b1=np.asarray(scene.v_b1, float), v_b2=np.asarray(scene.v_b2, float),
                          is_complex=complexity_rule(p_obs, d_ave))
+
+
+def fan_directions() -> np.ndarray:
+    """(FAN_AZIMUTHS, 3) unit vectors in T_k, orthogonal to z (v_b1), azimuth 0 = +x (toward the robot)."""
+    theta = np.arange(FAN_AZIMUTHS) * (2 * math.pi / FAN_AZIMUTHS)
+    return np.stack([np.cos(theta), np.sin(theta), np.zeros_like(theta)], axis=1)
+
+
+def _inflated(prim: tuple, delta: float) -> tuple:
+    if prim[0] == "sphere":
+        return ("sphere", prim[1], prim[2] + delta)
+    if prim[0] == "capsule":
+        return ("capsule", prim[1], prim[2], prim[3] + delta)
+    return ("box", prim[1], prim[2] + delta, prim[3])
+
+
+def clearance_fan(scene, frame: TargetFrame | None = None) -> np.ndarray:
+    """(len(FAN_HEIGHTS) * FAN_AZIMUTHS,) free length (m) of each fan ray, in [0, FAN_RANGE]; index
+    h * FAN_AZIMUTHS + j is the ray of height FAN_HEIGHTS[h] and azimuth j. A ray's free length is the
+    distance of its last sample before the first one inside an (inflated) obstacle or the main branch."""
+    frame = frame or scene_frame(scene)
+    prims = [_inflated(p, FAN_STEP / 2) for p in _to_local(_primitives_world(scene), frame)]
+    n = int(round(FAN_RANGE / FAN_STEP))
+    dist = FAN_STEP * np.arange(1, n + 1)
+    dirs = fan_directions()
+    origins = np.array([[0.0, 0.0, h] for h in FAN_HEIGHTS])
+    points = (origins[:, None, None, :] + dirs[None, :, None, :] * dist[None, None, :, None]).reshape(-1, 3)
+    lo_all, hi_all = points.min(axis=0), points.max(axis=0)
+    hit = np.zeros(len(points), bool)
+    for prim in prims:
+        lo, hi = _prim_aabb(prim)
+        if np.any(hi < lo_all) or np.any(lo > hi_all):
+            continue
+        hit |= _prim_contains(points, prim)
+    hit = hit.reshape(len(FAN_HEIGHTS) * FAN_AZIMUTHS, n)
+    first = np.where(hit.any(axis=1), hit.argmax(axis=1), n)
+    return np.concatenate([[0.0], dist])[first]

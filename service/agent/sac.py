@@ -8,8 +8,8 @@ Exploration aids (method decisions §2b; a plain SAC probe had 0% success after 
    every training scene. With `approach_choice` (the default) the demonstrator first chooses each scene's
    cutting approach around v_b1 by clearance and reachability (`scripted.choose_approach`, once per scene,
    cached in the worker; method decisions §2c); without it, every scene gets the fixed -x approach of T_k
-   that the v1 actor (models/actor-v1.pt) was trained with. All these transitions fill a separate demo buffer; each update
-   batch draws `demo_ratio` of its samples from it and the rest from the agent's own replay buffer.
+   that the v1 actor (models/actor-v1.pt) was trained with. All these transitions fill a separate demo
+   buffer; each update batch draws `demo_ratio` of its samples from it and the rest from the agent's own replay buffer.
 2. Behaviour-cloning warm start: `bc_steps` actor updates of mean-squared error between tanh(mean) and
    the scripted action on every demo state (noisy passes included, labelled with the scripted action at
    that state, so the clone also learns to recover from off-path states), with the log-std fitted to
@@ -580,8 +580,11 @@ def train(args: Args, resume: str | None = None) -> Path:
                     log(f"critic warm-up step {i}: td loss {loss:.4f}")
 
         # -- evaluation and checkpoints ---------------------------------------------------------------------
-        eval_files = [(Path(d).name, f) for d in args.eval_sets for f in _subset(d, args.eval_scenes, args.seed)]
-        val_files = [(Path(d).name, f) for d in args.val_sets for f in _subset(d, args.eval_scenes, args.seed + 1)]
+        # tagged by role as well as by set: a directory may be both a curve set and a validation set
+        eval_files = [(f"eval:{Path(d).name}", f) for d in args.eval_sets
+                      for f in _subset(d, args.eval_scenes, args.seed)]
+        val_files = [(f"val:{Path(d).name}", f) for d in args.val_sets
+                     for f in _subset(d, args.eval_scenes, args.seed + 1)]
         curve_path = run_dir / "curve.csv"
         fields = ["episodes", "env_steps", "updates", "wall_s", "simple", "complex", "val", "train_recent",
                   "alpha"]
@@ -600,9 +603,10 @@ def train(args: Args, resume: str | None = None) -> Path:
             for row in rows:
                 by.setdefault(row["set"], []).append(row["success"])
             rate = {k: float(np.mean(v)) for k, v in by.items()}
-            simple = rate.get(Path(args.eval_sets[0]).name, math.nan)
-            complex_ = rate.get(Path(args.eval_sets[1]).name, math.nan) if len(args.eval_sets) > 1 else math.nan
-            val = float(np.mean([rate[Path(d).name] for d in args.val_sets if Path(d).name in rate]))
+            simple = rate.get(f"eval:{Path(args.eval_sets[0]).name}", math.nan)
+            complex_ = (rate.get(f"eval:{Path(args.eval_sets[1]).name}", math.nan) if len(args.eval_sets) > 1
+                        else math.nan)
+            val = float(np.mean([rate[f"val:{Path(d).name}"] for d in args.val_sets if f"val:{Path(d).name}" in rate]))
             return {"simple": simple, "complex": complex_, "val": val}
 
         def curve_point() -> None:

@@ -42,9 +42,9 @@ Two parts:
    - step: the displacement to the current waypoint divided by LAMBDA, scaled down uniformly (not clipped per
      axis) so that its largest component is 1.
 
-`Approach()` (theta 0, no tilt, nearest roll) is the fixed -x approach the v1 actor (models/actor-v1.pt) was trained with
-(models/MODEL_CARD-v1.md); `--fixed` of the command line below measures it. The rule of that run differed in
-two details: no turn limit, and "aligned" tested only the angle to v_b1 (within 22.5 deg of orthogonal), not
+`Approach()` (theta 0, no tilt, nearest roll) is the fixed -x approach the v1 actor (models/actor-v1.pt) was
+trained with (models/MODEL_CARD-v1.md); `--fixed` of the command line below measures it. The rule of that run
+differed in two details: no turn limit, and "aligned" tested only the angle to v_b1 (within 22.5 deg of orthogonal), not
 the angle to the approach axis (docs/agent-v2.md compares both on the same scenes).
 
     python -m service.agent.scripted --scenes data/scenes-v2/train --subset 100 [--fixed]

@@ -580,11 +580,12 @@ def train(args: Args, resume: str | None = None) -> Path:
                     log(f"critic warm-up step {i}: td loss {loss:.4f}")
 
         # -- evaluation and checkpoints ---------------------------------------------------------------------
-        # tagged by role as well as by set: a directory may be both a curve set and a validation set
-        eval_files = [(f"eval:{Path(d).name}", f) for d in args.eval_sets
-                      for f in _subset(d, args.eval_scenes, args.seed)]
-        val_files = [(f"val:{Path(d).name}", f) for d in args.val_sets
-                     for f in _subset(d, args.eval_scenes, args.seed + 1)]
+        def tag(role: str, d: str) -> str:
+            """By role as well as by set: a directory may be both a curve set and a validation set."""
+            return f"{role}:{Path(d).name}"
+
+        eval_files = [(tag("eval", d), f) for d in args.eval_sets for f in _subset(d, args.eval_scenes, args.seed)]
+        val_files = [(tag("val", d), f) for d in args.val_sets for f in _subset(d, args.eval_scenes, args.seed + 1)]
         curve_path = run_dir / "curve.csv"
         fields = ["episodes", "env_steps", "updates", "wall_s", "simple", "complex", "val", "train_recent",
                   "alpha"]
@@ -603,10 +604,9 @@ def train(args: Args, resume: str | None = None) -> Path:
             for row in rows:
                 by.setdefault(row["set"], []).append(row["success"])
             rate = {k: float(np.mean(v)) for k, v in by.items()}
-            simple = rate.get(f"eval:{Path(args.eval_sets[0]).name}", math.nan)
-            complex_ = (rate.get(f"eval:{Path(args.eval_sets[1]).name}", math.nan) if len(args.eval_sets) > 1
-                        else math.nan)
-            val = float(np.mean([rate[f"val:{Path(d).name}"] for d in args.val_sets if f"val:{Path(d).name}" in rate]))
+            simple = rate.get(tag("eval", args.eval_sets[0]), math.nan)
+            complex_ = rate.get(tag("eval", args.eval_sets[1]), math.nan) if len(args.eval_sets) > 1 else math.nan
+            val = float(np.mean([rate[tag("val", d)] for d in args.val_sets if tag("val", d) in rate]))
             return {"simple": simple, "complex": complex_, "val": val}
 
         def curve_point() -> None:

@@ -131,9 +131,10 @@ class OmplOptions:
     simplify_fraction: float = 0.1
     """Share of the budget reserved for simplification when an anytime planner would use it all."""
     end_reserve_s: float = 0.1
-    """Search and simplification end this long before the deadline: the re-verification of the path and the
-    tool path run after them (30-150 ms on this 2-core machine at load 2; with the search running to the
-    deadline, 7 of 300 OMPL plans on v2 test-complex came back past the harness's budget + 50 ms)."""
+    """Search and simplification end this long (at most half the budget) before the deadline: the
+    re-verification of the path and the tool path run after them. With the search running to the deadline,
+    7 of 300 OMPL plans on v2 test-complex (this 2-core machine, load 2) came back 51-156 ms after it, past
+    the harness's budget + 50 ms."""
     stop_on_first: bool = False
     """Stop anytime planners at their first exact solution (tests use it with a generous budget)."""
     range: float | None = None

@@ -68,6 +68,7 @@ cells are the main branch's intrusion into Z0 (top rows, above k) and far clutte
 probe batch they averaged 15.4-18.3 (or none: inf) against 11.1-14.3 for complex scenes, and gamma is
 the midpoint of that gap."""
 HU_EPS = 1e-12
+"""Additive epsilon of the log-scaled Hu moments (see the module docstring)."""
 FAN_AZIMUTHS = 12
 """Rays per height of the clearance fan, every 360 / 12 = 30 deg about v_b1 from T_k x (toward the robot)."""
 FAN_HEIGHTS = (-0.03, 0.0, 0.03)
@@ -76,7 +77,6 @@ FAN_RANGE = 0.15
 """Ray length (m): the last 15 cm of an approach, where the hand is inside the clutter around k."""
 FAN_STEP = 0.01
 """Sample spacing (m) along a ray."""
-"""Additive epsilon of the log-scaled Hu moments (see the module docstring)."""
 
 
 @dataclass(frozen=True)

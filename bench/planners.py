@@ -10,6 +10,8 @@ Same conditions for every planner of a run:
   (default `PLANNING`'s 1 mm) and the same goal region (the checker's cutting-pose set) for all, the same
   factory, IK and caching as the service's workers (so the service plans what this measured); the augment
   agent retrieves from `--base` (default the shipped `models/experiences.json`, the base the service seeds);
+  with `--leave-one-out` a scene's own experiences (built from that very scene) are left out of its base,
+  which is how a base's own split can tune a planner that retrieves;
 - the harness enforces the budget: a plan that comes back later than budget + 50 ms (`LATE_S`, wall clock
   measured here around the call) counts as `timeout` whatever it claims; reported times are this wall time;
 - every planner runs on every scene in one process pool, tasks ordered scene by scene (each scene's
@@ -240,13 +242,22 @@ _worker: dict[str, Any] = {}
 """This worker process's WorldProvider, experience base, actor path and planners (set by `_init_worker`)."""
 
 
-def _context():
-    from service.planning.context import PlanContext
+def _context(scene_id: str | None = None):
+    """A fresh context (one retrieval per plan); with leave-one-out, over the base without `scene_id`'s own
+    experiences (built once per scene and worker)."""
+    from service.planning.context import ExperienceBase, PlanContext
 
-    return PlanContext.local(_worker["model"], _worker["base"], worlds=_worker["worlds"])
+    base = _worker["base"]
+    if _worker["leave_one_out"] and scene_id is not None:
+        if scene_id not in _worker["bases"]:
+            _worker["bases"][scene_id] = ExperienceBase.from_experiences(
+                e for e in _worker["experiences"] if e.source_scene_id != scene_id)
+        base = _worker["bases"][scene_id]
+    return PlanContext.local(_worker["model"], base, worlds=_worker["worlds"])
 
 
-def _init_worker(warm_scene: str, planner_names: list[str], margin: float, model: str, base: str | None) -> None:
+def _init_worker(warm_scene: str, planner_names: list[str], margin: float, model: str, base: str | None,
+                 leave_one_out: bool = False) -> None:
     """The worker's planning conditions (one WorldProvider over WorldConfig(margin)), planners, actor and base;
     each planner's `warm_up(scene, context)` (where it has one) pays per-process costs (robot loading, imports,
     the base's index) before the first timed plan."""
@@ -260,6 +271,13 @@ def _init_worker(warm_scene: str, planner_names: list[str], margin: float, model
     _worker["worlds"] = WorldProvider(replace(PLANNING, margin=margin))
     _worker["model"] = model
     _worker["base"] = ExperienceBase.from_file(base) if base else ExperienceBase.from_experiences([])
+    _worker["leave_one_out"], _worker["bases"] = leave_one_out, {}
+    if leave_one_out:
+        from service.experience.build import load_base_file
+        from service.experience.experience import Experience
+
+        _worker["experiences"] = [Experience.from_dict(d, validate=False) for d in load_base_file(base)] \
+            if base else []
     _worker["planners"] = {}
     scene = load_scene(warm_scene)
     for name in planner_names:
@@ -283,7 +301,7 @@ def run_one(scene_path: str, planner_name: str, budget_s: float, seed: int) -> d
                            "planner": planner_name, "seed": seed, "budget_s": budget_s,
                            "margin_m": _worker["worlds"].config.margin, "plan": None, "check": None, "error": None}
     try:
-        context = _context()
+        context = _context(scene.id)
         world = context.world(scene)
         rec["start_distance_m"] = float(np.linalg.norm(world.fk(np.asarray(scene.start_joints)).position - scene.k))
         t_plan = time.perf_counter()
@@ -353,6 +371,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default="models/actor.pt", help="actor of the RL planners")
     ap.add_argument("--base", default="models/experiences.json",
                     help="experience base file of the augment agent ('' for none)")
+    ap.add_argument("--leave-one-out", action="store_true",
+                    help="plan each scene without the base's experiences built from it (tuning on a base's split)")
     ap.add_argument("--limit", type=int, help="only the first N scenes (sorted by file name)")
     ap.add_argument("--summary-only", action="store_true", help="summarize the existing results only")
     args = ap.parse_args(argv)
@@ -399,13 +419,14 @@ def main(argv: list[str] | None = None) -> int:
                 with single_thread_env(), \
                         ProcessPoolExecutor(max_workers=args.workers, mp_context=ctx, initializer=_init_worker,
                                             initargs=(str(scene_files[0]), planners, args.margin, args.model,
-                                                      args.base or None)) as pool, \
+                                                      args.base or None, args.leave_one_out)) as pool, \
                         open(out / RESULTS, "a", encoding="utf-8") as sink:
                     futures = {pool.submit(run_one, f, p, args.budget, args.seed): (f, p) for f, p in tasks}
                     for i, fut in enumerate(as_completed(futures), 1):
                         rec = fut.result()
                         rec["split"] = args.split
                         rec["workers"] = args.workers
+                        rec["leave_one_out"] = args.leave_one_out
                         sink.write(json.dumps(rec) + "\n")
                         sink.flush()
                         elapsed = time.perf_counter() - t_start

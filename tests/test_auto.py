@@ -10,7 +10,7 @@ from test_fusion import _cell, _experience
 
 from service.baselines.ompl_planners import (CuttingPose, cutting_pose_from_local, experience_cutting_poses,
                                              region_limits)
-from service.planning.auto import AutoPlanner
+from service.planning.auto import AUGMENT_SHARE, AutoPlanner
 from service.planning.context import ExperienceBase, PlanContext, run_plan
 from service.scene.frames import scene_frame
 from service.sim.checker import check_plan
@@ -63,6 +63,10 @@ def test_auto_falls_back_to_the_sampler_within_the_same_budget(open_scene, actor
     assert result.success and result.details["stage"] == "sampler", result.details
     assert result.details["augment"]["failure"] is not None
     assert result.joint_path[0] == pytest.approx(list(open_scene.start_joints))
+    # The agent's executed moves are start states of the search: the plan keeps the part it used.
+    start_path = result.details["start_path"]
+    assert start_path["configurations"] >= 1 and 1 <= start_path["used"] <= start_path["configurations"]
+    assert result.details["shortcut"]["path_length_m"] <= result.details["shortcut"]["raw_path_length_m"]
     assert check_plan(open_scene, result.joint_path).success
-    assert result.timing["augment_stage"] <= 0.4 * budget + 0.1
+    assert result.timing["augment_stage"] <= AUGMENT_SHARE * budget + 0.1
     assert result.planning_time_s <= budget + 0.05

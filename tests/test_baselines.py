@@ -198,3 +198,21 @@ def test_start_already_cutting_is_a_one_waypoint_success(empty_scene, scene_dict
     result = _plan(get_planner("ompl:bitstar"), scene, 1.0)
     assert result.success and result.joint_path == [list(scene.start_joints)] and result.path_length_m == 0.0
     assert check_plan(scene, result.joint_path).success
+
+
+@pytest.mark.parametrize("name", ["ompl:rrtconnect", "ompl:aorrtc"])
+def test_a_start_path_is_reused_when_the_search_goes_on_from_it(name, wall_scene):
+    """A valid path that got around the wall but stopped short (e.g. the augment agent's moves): its end connects
+    to a cutting configuration, and the plan is that path plus the connection, judged by the checker."""
+    first = _plan(_planner(name), wall_scene, BUDGET_S)
+    assert first.success and len(first.joint_path) >= 3
+    prefix = first.joint_path[:-1]
+    result = _planner(name).plan(wall_scene, budget_s=BUDGET_S, seed=0, context=PlanContext.local(),
+                                 start_path=prefix)
+    _assert_valid_plan(wall_scene, result, name)
+    used = result.details["start_path"]["used"]
+    assert result.details["start_path"]["configurations"] == len(prefix) and used >= 2
+    assert np.allclose(result.joint_path[:used], prefix[:used], atol=0, rtol=0)
+    with pytest.raises(ValueError, match="start_joints"):
+        _planner(name).plan(wall_scene, budget_s=BUDGET_S, seed=0, context=PlanContext.local(),
+                            start_path=prefix[1:])

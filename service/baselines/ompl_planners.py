@@ -46,6 +46,15 @@ Problem set-up, identical for every algorithm:
   an estimate of the re-verification time. The returned path is re-verified at the checker's
   configurations (the simplifier subdivides and smooths segments) and the shortest verified candidate
   (simplified or raw) is returned; `details["simplified"]` says which.
+- **Tool-path shortcut** (`shortcut_s`, off for the plain baselines; `auto` uses it instead of OMPL's
+  simplifier): `service.sim.shortcut.shortcut_tool_path` on the verified path for at most `shortcut_s`: greedy
+  shortcuts, a switch to another configuration of the goal set, then partial shortcuts, all for the tool path
+  the checker measures (`details["shortcut"]`).
+- **Start path** (`plan(..., start_path=)`, `auto` passes the augment agent's executed moves): a valid path
+  from start_joints that stopped short of the goal. Every configuration of it is an OMPL start state
+  (`addStartState`), so the trees grow from all of them, and a solution rooted at one is returned behind the
+  part of the start path leading there; the straight-line check to the goals is also tried from its end,
+  for every algorithm. Its own segments are not re-verified (its maker checked them as the checker does).
 - **Budget**: the search gets OMPL's timed termination condition (the budget left after goal sampling,
   less `simplify_fraction` for anytime planners), ending `end_reserve_s` before the deadline; in addition the
   validity callbacks raise `_Abort` at that end (during simplification: at the end less the verification
@@ -89,7 +98,9 @@ from service.scene.frames import scene_frame
 from service.scene.geometry import matrix_to_quat, quat_to_matrix
 from service.scene.models import Failure, PlanResult, Scene
 from service.sim.checker import tool_path_length
-from service.sim.world import IK_ORIENTATION_TOL, IK_POSITION_TOL, MOTION_RESOLUTION, World, interpolate
+from service.sim.shortcut import shortcut_tool_path
+from service.sim.world import (IK_ORIENTATION_TOL, IK_POSITION_TOL, MOTION_RESOLUTION, World, bisection_order,
+                               interpolate)
 
 DEFAULT_BUDGET_S = 2.0
 
@@ -144,6 +155,12 @@ class OmplOptions:
     experience_goals: int = 0
     """Cutting poses drawn from the retrieved experience's pose GMMs of k's cell (`experience_cutting_poses`),
     tried before the grid; 0: goal sampling ignores the experience (the plain baselines)."""
+    shortcut_s: float = 0.0
+    """After simplification, shorten the tool path (`service.sim.shortcut.shortcut_tool_path`: greedy
+    shortcuts, a switch to another configuration of the goal set, partial shortcuts) for at most this long
+    (s, within the search's end); 0: off (the plain baselines return OMPL's simplified path)."""
+    shortcut_patience: int = 0
+    """Partial shortcuts stop after this many failed tries in a row (0: none)."""
 
 
 def cutting_quaternion(frame, theta: float, psi: float, tilt: float = 0.0) -> np.ndarray:
@@ -445,24 +462,6 @@ def _checked_states(path: np.ndarray, resolution: float) -> int:
     return int(np.sum(np.maximum(1, np.ceil(steps - 1e-12))))
 
 
-def _bisection_order(n: int) -> list[int]:
-    """Indices 1..n (n = last) in coarse-to-fine order: n, then midpoints of ever finer halvings."""
-    order, seen = [n], {0, n}
-    segments = [(0, n)]
-    while segments:
-        nxt = []
-        for a, b in segments:
-            if b - a < 2:
-                continue
-            m = (a + b) // 2
-            if m not in seen:
-                seen.add(m)
-                order.append(m)
-            nxt += [(a, m), (m, b)]
-        segments = nxt
-    return order
-
-
 class _Abort(Exception):
     """Raised from the validity callbacks past the deadline; nanobind carries it through OMPL's C++ frames
     back to `solve`/`simplifySolution`, so a planner that never returns (AORRTC's loop, ompl/ompl#1471)
@@ -504,16 +503,23 @@ class OmplPlanner:
     def anytime(self) -> bool:
         return self.algorithm != "rrtconnect"
 
-    def plan(self, scene: Scene, *, budget_s: float = DEFAULT_BUDGET_S, seed: int = 0, context) -> PlanResult:
+    def plan(self, scene: Scene, *, budget_s: float = DEFAULT_BUDGET_S, seed: int = 0, context,
+             start_path: Sequence[Sequence[float]] | None = None) -> PlanResult:
         """Plan in `context.world(scene)` (its collision margin and goal region; see the module docstring); with
-        `experience_goals`, the result names the experience that guided the goal set."""
-        result = self._plan(scene, budget_s, seed, context)
+        `experience_goals`, the result names the experience that guided the goal set.
+
+        `start_path` (m, dof): a valid path from start_joints that did not reach the goal (e.g. the augment agent's
+        executed moves). Its configurations are start states too: the search may go on from any of them, and a
+        solution rooted at one is returned behind the part of `start_path` that leads there
+        (`details["start_path"]`)."""
+        result = self._plan(scene, budget_s, seed, context, start_path)
         if self.options.experience_goals:
             retrieved = context.retrieve(scene)  # retrieved once per context: no second query
             result.experience = retrieved.ref if retrieved is not None else None
         return result
 
-    def _plan(self, scene: Scene, budget_s: float, seed: int, context) -> PlanResult:
+    def _plan(self, scene: Scene, budget_s: float, seed: int, context,
+              start_path: Sequence[Sequence[float]] | None) -> PlanResult:
         t0 = time.perf_counter()
         budget_s = float(budget_s)
         deadline = t0 + budget_s
@@ -524,6 +530,19 @@ class OmplPlanner:
         details: dict[str, Any] = {"algorithm": self.algorithm, "options": asdict(opts),
                                    "ompl_seed": int(seed) + 1, "simplified": False}
         start = np.asarray(scene.start_joints, float)
+        prefix = np.asarray(start_path if start_path is not None else [start], float)
+        if not np.allclose(prefix[0], start, atol=1e-9, rtol=0.0):
+            raise ValueError("start_path must begin at the scene's start_joints")
+
+        def shared_prefix(qs: np.ndarray) -> int:
+            """How many leading waypoints `qs` has in common with `prefix` (0: it does not begin at start)."""
+            return next((i for i in range(min(len(prefix), len(qs)), 0, -1)
+                         if np.allclose(qs[:i], prefix[:i], atol=1e-9, rtol=0.0)), 0)
+
+        def rooted(qs: np.ndarray) -> np.ndarray:
+            """A path from a configuration of `prefix` (where the search started it) behind the prefix up to it."""
+            root = next(i for i in range(len(prefix)) if np.allclose(prefix[i], qs[0], atol=1e-9, rtol=0.0))
+            return np.concatenate([prefix[:root], qs]) if root else qs
 
         def fail(failure: Failure, reason: str) -> PlanResult:
             return PlanResult.failed(scene, self.name, failure, reason, planning_time_s=time.perf_counter() - t0,
@@ -550,7 +569,7 @@ class OmplPlanner:
         def motion_valid(q0: np.ndarray, q1: np.ndarray) -> bool:
             """The checker's configurations interpolate(q0, q1)[1:], coarse to fine."""
             qs = interpolate(q0, q1, opts.resolution)
-            for k in _bisection_order(len(qs) - 1):
+            for k in bisection_order(len(qs) - 1):
                 counters["motion_states"] += 1
                 if not valid_q(qs[k]):
                     return False
@@ -580,16 +599,18 @@ class OmplPlanner:
             return fail(Failure.invalid_ik, "no valid cutting configuration found within the budget")
 
         raw_path: np.ndarray | None = None
-        if self.algorithm == "aorrtc":
+        if self.algorithm == "aorrtc" or start_path is not None:
             # OMPL 2.0.1's AORRTC returns a zero-length goal-to-goal path, or never returns, when the
             # start connects straight to a goal (ompl/ompl#1420, fix pending in #1471). Do its
             # straight-line check here: the shortest collision-free straight motion to a goal.
+            # A start path's end (the nearest to the goal it got) is tried as well, for every algorithm.
             t_direct = time.perf_counter()
-            for q in sorted(gs.goals, key=lambda g: float(np.linalg.norm(g - start))):
+            for a, q in sorted(((a, g) for a in {0, len(prefix) - 1} for g in gs.goals),
+                               key=lambda c: float(np.linalg.norm(c[1] - prefix[c[0]]))):
                 if time.perf_counter() >= end:
                     break
-                if motion_valid(start, q):
-                    raw_path = np.stack([start, q])
+                if motion_valid(prefix[a], q):
+                    raw_path = np.concatenate([prefix[:a + 1], q[None]])
                     break
             timing["direct_check_s"] = time.perf_counter() - t_direct
             details["direct_connection"] = raw_path is not None
@@ -630,6 +651,11 @@ class OmplPlanner:
             for j in range(dof):
                 s_start[j] = float(start[j])
             ss.setStartState(s_start)
+            for q in prefix[1:]:
+                s = space.allocState()
+                for j in range(dof):
+                    s[j] = float(q[j])
+                ss.addStartState(s)
             goal = ob.GoalStates(si)
             for q in gs.goals:
                 s = space.allocState()
@@ -678,7 +704,7 @@ class OmplPlanner:
                     return fail(Failure.no_solution, f"only an approximate solution ({status_name})")
                 return fail(Failure.timeout, f"no solution within the budget ({status_name})")
             path = ss.getSolutionPath()
-            raw_path = np.array([as_array(path.getState(i)) for i in range(path.getStateCount())])
+            raw_path = rooted(np.array([as_array(path.getState(i)) for i in range(path.getStateCount())]))
             details["cost_raw_rad"] = _joint_length(raw_path)
         else:
             ss = None
@@ -686,10 +712,11 @@ class OmplPlanner:
 
         def verified(qs: np.ndarray) -> bool:
             """Starts at start, ends in a cutting pose, every segment free at the checker's
-            configurations (with the margin, no cut-off)."""
-            return (len(qs) >= 2 and bool(np.allclose(qs[0], start, atol=1e-9, rtol=0.0))
-                    and world.is_cutting_pose(qs[-1])
-                    and all(motion_valid(q0, q1) for q0, q1 in zip(qs[:-1], qs[1:])))
+            configurations (with the margin, no cut-off); the segments it shares with `start_path` were checked
+            by whoever made it."""
+            shared = shared_prefix(qs)
+            return (len(qs) >= 2 and shared >= 1 and world.is_cutting_pose(qs[-1])
+                    and all(motion_valid(q0, q1) for q0, q1 in zip(qs[shared - 1:-1], qs[shared:])))
 
         # -- simplification --------------------------------------------------------------------
         # ss.simplifySolution in the remaining budget less the time re-verification will take
@@ -711,7 +738,7 @@ class OmplPlanner:
                     details["simplify_interrupted"] = True
                 timing["simplify_s"] = time.perf_counter() - t_simp
                 path = ss.getSolutionPath()
-                simplified = np.array([as_array(path.getState(i)) for i in range(path.getStateCount())])
+                simplified = rooted(np.array([as_array(path.getState(i)) for i in range(path.getStateCount())]))
                 if not np.array_equal(simplified, raw_path):
                     candidates.append(("simplified", simplified))
             else:
@@ -725,12 +752,24 @@ class OmplPlanner:
             if details.get("aborted"):  # the aborted planner's partial solution is not to be trusted
                 return fail(Failure.timeout, "aborted; its reported solution failed re-verification")
             return fail(Failure.collision, "the planner's path failed re-verification")
+        if start_path is not None:
+            details["start_path"] = {"configurations": len(prefix), "used": shared_prefix(chosen[1])}
         details["simplified"] = chosen[0] == "simplified"
         if len(candidates) > 1 and not details["simplified"]:
             details["simplify_rejected"] = "simplified path failed re-verification; raw path kept"
         details["cost_rad"] = _joint_length(chosen[1])
         joint_path = chosen[1].copy()
         joint_path[0] = start  # OMPL copies the start exactly; make it explicit
+        if opts.shortcut_s > 0.0:
+            # Every new segment is checked at the World's margin; the goal set's configurations are valid and
+            # straight segments between configurations within the joint limits stay within them.
+            left = max(0.0, min(opts.shortcut_s, end - time.perf_counter()))
+            short = shortcut_tool_path(world, joint_path, time.monotonic() + left, goals=gs.goals,
+                                       rng=np.random.default_rng(seed), patience=opts.shortcut_patience)
+            joint_path = short.joint_path
+            timing["shortcut_s"] = short.seconds
+            details["shortcut"] = {"raw_path_length_m": short.raw_length_m, "path_length_m": short.length_m,
+                                   "tried": short.tried, "accepted": short.accepted}
         details["waypoints"] = len(joint_path)
         planning_time = time.perf_counter() - t0
 

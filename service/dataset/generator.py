@@ -729,11 +729,10 @@ class _Exhausted(Exception):
 
 def _motion_free(world, q0, q1, counter: list[int] | None = None) -> bool:
     """The checker's configurations of q0 -> q1 (q0 excluded), coarse to fine, PLAN_MARGIN clear."""
-    from service.baselines.ompl_planners import _bisection_order
-    from service.sim.world import interpolate
+    from service.sim.world import bisection_order, interpolate
 
     qs = interpolate(q0, q1)
-    for i in _bisection_order(len(qs) - 1):
+    for i in bisection_order(len(qs) - 1):
         if counter is not None:
             counter[0] += 1
             if counter[0] > PLAN_CHECKS:

@@ -24,7 +24,7 @@ gate to protect against. With a gate set, the retrieved experience is still repo
 (`experience: {id, similarity}`) with `details.reconstruction = "gated"`.
 
 Path shortcutting (`smooth`, on by default). A successful plan's joint path is shortened by straight joint-space
-shortcuts that are collision-free (checked as every move) and shorten the tool path (`shortcut_path`), in the
+shortcuts that are collision-free (checked as every move) and shorten the tool path (`shortcut_result`), in the
 budget left, as the OMPL baselines simplify theirs. It changes neither success nor the steps taken, only the
 waypoints returned; `details.smoothing` keeps the raw rollout's length and waypoint count. On the `experience`
 split it took the median tool path of successes from 0.390 m to 0.301 m (1.38x to 1.09x the straight line).
@@ -45,80 +45,42 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any, Sequence
-
-import numpy as np
+from typing import Any
 
 from service.agent.rollout import MAX_STEPS, PATIENCE, PolicyRollout, StepContext, StepDecision
 from service.experience.experience import Experience
 from service.fusion.reconstruct import FusionParams, reconstruct_action
 from service.scene.models import PlanResult, Scene
+from service.sim.checker import tool_path_length
+from service.sim.shortcut import shortcut_tool_path
 from service.sim.world import World
 
 DEFAULT_GATE: float | None = None
 """Similarity below which no reconstruction is done; None: off (see module docstring and bench/README)."""
 
 DEFAULT_SMOOTH = True
-"""Shortcut a successful plan's joint path within the budget left (`shortcut_path`), as the OMPL baselines
+"""Shortcut a successful plan's joint path within the budget left (`shortcut_result`), as the OMPL baselines
 simplify theirs; the raw rollout's length stays in details["smoothing"]["raw_path_length_m"]."""
 
 SMOOTH_RESERVE_S = 0.02
 """Budget (s) left untouched by path shortcutting, for the caller's bookkeeping."""
 
 
-def shortcut_path(world: World, joint_path: Sequence[Sequence[float]], deadline: float
-                  ) -> tuple[list[list[float]], int]:
-    """Shorten a valid joint path by shortcuts, as OMPL's planners simplify theirs. -> (path, segments tried).
-
-    From waypoint i, try a straight joint-space segment to j = the last waypoint, then halfway back toward i,
-    halving until a segment is collision-free (`World.motion_free`, the 0.01 rad checks every move of the
-    rollout passes) and shortens the tool path (the checker's measure, `tool_path_length`); then continue from
-    the waypoint reached. Endpoints are kept (start_joints, the cutting pose); segments of consecutive
-    waypoints are the executed moves and need no check. Deterministic; stops at `deadline` (monotonic),
-    keeping what it found.
-    """
-    from service.sim.checker import tool_path_length
-
-    path = [np.asarray(q, float) for q in joint_path]
-    n = len(path)
-    if n < 3:
-        return [q.tolist() for q in path], 0
-    seg = [tool_path_length(world, np.stack([path[k], path[k + 1]])) for k in range(n - 1)]
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    out, i, tried = [path[0]], 0, 0
-    while i < n - 1:
-        nxt, gap = i + 1, n - 1 - i
-        while gap > 1 and time.monotonic() < deadline:
-            j = i + gap
-            tried += 1
-            if (tool_path_length(world, np.stack([path[i], path[j]])) < cum[j] - cum[i] - 1e-9
-                    and world.motion_free(path[i], path[j])):
-                nxt = j
-                break
-            gap //= 2
-        out.append(path[nxt])
-        i = nxt
-    return [q.tolist() for q in out], tried
-
-
-def shortcut_result(result: PlanResult, world: World, deadline: float) -> None:
-    """Shortcut a successful plan's joint path in place (`shortcut_path`) where that shortens its tool path;
-    details["smoothing"] keeps the raw path's length and waypoint count, timing["smoothing"] the time taken."""
-    from service.sim.checker import tool_path_length
-
-    t = time.monotonic()
-    raw_len = float(result.path_length_m)
-    path, tried = shortcut_path(world, result.joint_path, deadline)
-    info = {"raw_path_length_m": raw_len, "raw_waypoints": len(result.joint_path), "waypoints": len(path),
-            "segments_tried": tried}
-    if len(path) < len(result.joint_path):
-        length = tool_path_length(world, np.asarray(path))
-        if length < raw_len:
-            result.joint_path = path
-            result.tool_path = [world.fk(np.asarray(q)).as_list() for q in path]
+def shortcut_result(result: PlanResult, world: World, deadline: float, **options: Any) -> None:
+    """Shortcut a successful plan's joint path in place (`service.sim.shortcut.shortcut_tool_path`, greedy unless
+    `options` ask for more) where that shortens its tool path; details["smoothing"] keeps the raw path's length
+    and waypoint count, timing["smoothing"] the time taken."""
+    short = shortcut_tool_path(world, result.joint_path, deadline, **options)
+    info = {"raw_path_length_m": float(result.path_length_m), "raw_waypoints": len(result.joint_path),
+            "waypoints": len(short.joint_path), "segments_tried": sum(short.tried.values()),
+            "seconds": short.seconds}
+    if short.accepted and sum(short.accepted.values()):
+        length = tool_path_length(world, short.joint_path)
+        if length < float(result.path_length_m):
+            result.joint_path = short.joint_path.tolist()
+            result.tool_path = [world.fk(q).as_list() for q in short.joint_path]
             result.path_length_m = length
-    info["seconds"] = time.monotonic() - t
-    result.timing["smoothing"] = info["seconds"]
+    result.timing["smoothing"] = short.seconds
     result.details["smoothing"] = info
 
 

@@ -3,53 +3,68 @@
 Within one budget:
 
 1. **augment**: the augment agent (`AugmentPlanner`: the SAC policy reconstructed with the retrieved
-   experience, shortcut) with `AUGMENT_SHARE` of the budget. Its success ends the plan (`details.stage =
-   "augment"`): the short, direct motion the learned agent makes.
-2. **sampler**: otherwise AORRTC from `start_joints` in the time left less `END_RESERVE_S`, stopped at its
-   first solution (as `ompl:aorrtc+experience`, its goal set starts with cutting poses drawn from the same
-   retrieved experience's pose GMMs of k's cell, IK-solved and validated, then the usual sampling of the goal
-   region), its path simplified by OMPL and then shortcut by the augment agent's `shortcut_path` (shorter tool
-   path, collision-checked) in what is left (`details.stage = "sampler"`).
+   experience, shortcut) for at most `AUGMENT_STEPS` steps and `AUGMENT_SHARE` of the budget. Its success ends
+   the plan (`details.stage = "augment"`): the short, direct motion the learned agent makes.
+2. **sampler**: otherwise RRT-Connect in the time left (OMPL's wrapper ends 0.1 s before the deadline), from
+   `start_joints` *and from every configuration the augment agent reached* (its executed moves are a valid
+   path, `start_path`: a search rooted where the agent got stuck, often a straight motion from a cutting pose,
+   keeps that part of its motion). As `ompl:aorrtc+experience`, the goal set starts with cutting poses drawn
+   from the same retrieved experience's pose GMMs of k's cell, IK-solved and validated, then the usual sampling
+   of the goal region. The first solution is shortened for the tool path (`service.sim.shortcut`: greedy
+   shortcuts, a switch to another configuration of the goal set, partial shortcuts) for at most
+   `SAMPLER_OPTIONS["shortcut_s"]` (`details.stage = "sampler"`; `details.start_path`, `details.shortcut`).
 
 Both stages plan in the context's planning World (one margin, one goal region) and share its retrieval (the
 experience is retrieved once). The caller judges the result with the contract's checker as for every planner.
-`timing` carries `augment_stage` and `sampler_stage` (seconds), `details.augment` what the first stage did,
-`details.smoothing` what the shortcut pass did to the sampler's path.
+`timing` carries `augment_stage` and `sampler_stage` (seconds), `details.augment` what the first stage did.
+
+The stage parameters were chosen on the v2 `experience` split (a tuning split: never a test set) by two-fold
+cross-validation: scenes experience-0000..0049 planned with a base of only the other half's experiences
+(`models/experiences.json` filtered by `source_scene_id`), and the other way round, so that no scene met its own
+experience; README "auto" has the variants measured. The choice was then run once more over the whole split
+with `python -m bench.planners --scenes data/scenes-v2/experience --planners ompl:aorrtc,auto --leave-one-out`.
 """
 from __future__ import annotations
 
 import time
 
 from service.baselines.ompl_planners import EXPERIENCE_GOALS, OmplPlanner
-from service.planning.augment import AugmentPlanner, shortcut_result
+from service.planning.augment import AugmentPlanner
 from service.scene.models import PlanResult, Scene
 
 AUGMENT_SHARE = 0.6
-"""Share of the budget the augment stage may use: it caps only slow runs, since a failing augment run returns
-early and the sampler then starts at once. Chosen on the `experience` split (`python -m bench.planners --split
-experience --planners augment --budget 2 --workers 1`, load average 3-4; note the base holds these scenes' own
-experiences): 89 successes, of which 76 / 82 came back within 0.8 / 1.2 s; 8 of the 11 failures returned within
-0.7 s. 0.6 keeps 82 of the 89 short augment paths and leaves the sampler >= 0.8 s."""
+"""Share of the budget the augment stage may use at most. Since `AUGMENT_STEPS` it rarely binds (the stage took a
+median 0.25 s, p90 0.6 s, in the cross-validation of the module docstring)."""
 
+AUGMENT_STEPS = 30
+"""Step limit of the augment stage (the augment planner alone has MAX_STEPS = 100). On the v2 `experience` split
+(two-fold cross-validation, module docstring) the augment agent solved 15 of 100 scenes: 9 within 28 steps (all
+within 0.75 s), the other 6 after 55-85 steps and 0.6-2.1 s; its 85 failures took a median 0.62 s, 36 of them
+the full 100 steps. With 30 steps the stage's median fell from 0.57 s to 0.27 s, and what the agent reached still
+seeds the sampler (`start_path`)."""
 
-END_RESERVE_S = 0.1
-"""The sampler stage ends this long before the deadline. OMPL's planners come back after their budget under load
-(AORRTC's p95 2.05 s at 2 s with load average 5-6): in the first benchmark run of `auto` (anytime AORRTC to the
-deadline) 10 of 100 test-complex plans found a path but came back 50-140 ms late, i.e. timeouts. Hence also the
-stop at the first solution: an anytime search would spend the slack that keeps the answer in time, and the
-shortcut pass shortens the path afterwards."""
+SAMPLER = "rrtconnect"
+"""OMPL algorithm of the sampler stage. It stops at its first solution anyway, and RRT-Connect got there in a
+median 0.13 s against AORRTC's 0.64 s (stopped at its first) on the same cross-validation."""
+
+SAMPLER_OPTIONS = {"simplify": False, "shortcut_s": 0.3, "shortcut_patience": 60, "goal_fraction": 0.1}
+"""`OmplOptions` of the sampler stage beyond the experience goals: no OMPL simplifier (its median 0.51 s on
+RRT-Connect's paths) but the tool-path shortcut for at most 0.3 s (60 failed partial shortcuts in a row end it
+sooner), and goal sampling that may stop at a tenth of the stage's budget once a goal is found (a quarter for the
+plain baselines). Chosen among the variants of README "auto" by the cross-validation of the module docstring."""
 
 
 class AutoPlanner:
     name = "auto"
 
-    def __init__(self, augment_share: float = AUGMENT_SHARE, experience_goals: int = EXPERIENCE_GOALS):
+    def __init__(self, augment_share: float = AUGMENT_SHARE, experience_goals: int = EXPERIENCE_GOALS,
+                 augment_steps: int = AUGMENT_STEPS, **sampler_options):
         if not 0.0 < augment_share < 1.0:
             raise ValueError("augment_share must lie in (0, 1)")
         self.augment_share = float(augment_share)
-        self.augment = AugmentPlanner()
-        self.sampler = OmplPlanner("aorrtc", name=self.name, experience_goals=int(experience_goals),
-                                   stop_on_first=True)
+        self.augment = AugmentPlanner(max_steps=int(augment_steps))
+        self.sampler = OmplPlanner(SAMPLER, name=self.name, experience_goals=int(experience_goals),
+                                   stop_on_first=True, **{**SAMPLER_OPTIONS, **sampler_options})
 
     def warm_up(self, scene: Scene, context) -> None:
         self.augment.warm_up(scene, context)
@@ -65,10 +80,8 @@ class AutoPlanner:
             first.details["stage"] = "augment"
             first.timing.update(augment_stage=t1 - t0, sampler_stage=0.0)
             return first
-        end = deadline - END_RESERVE_S
-        result = self.sampler.plan(scene, budget_s=max(0.0, end - t1), seed=seed, context=context)
-        if result.success:
-            shortcut_result(result, context.world(scene), end)
+        result = self.sampler.plan(scene, budget_s=max(0.0, deadline - t1), seed=seed, context=context,
+                                   start_path=first.joint_path if len(first.joint_path) > 1 else None)
         t2 = time.monotonic()
         result.planning_time_s = t2 - t0
         result.experience = result.experience or first.experience

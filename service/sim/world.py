@@ -411,3 +411,21 @@ def interpolate(q0: np.ndarray, q1: np.ndarray, resolution: float = MOTION_RESOL
     n = max(1, int(math.ceil(float(np.max(np.abs(q1 - q0))) / resolution - 1e-12)))
     t = np.linspace(0.0, 1.0, n + 1)[:, None]
     return q0 + t * (q1 - q0)
+
+
+def bisection_order(n: int) -> list[int]:
+    """Indices 1..n (n = last) in coarse-to-fine order: n, then midpoints of ever finer halvings."""
+    order, seen = [n], {0, n}
+    segments = [(0, n)]
+    while segments:
+        nxt = []
+        for a, b in segments:
+            if b - a < 2:
+                continue
+            m = (a + b) // 2
+            if m not in seen:
+                seen.add(m)
+                order.append(m)
+            nxt += [(a, m), (m, b)]
+        segments = nxt
+    return order

@@ -1,0 +1,192 @@
+"""Shortening a valid joint path for the tool path the checker measures (`tool_path_length`).
+
+Three passes, each keeping the path valid (every new segment is checked as the checker checks motions: no joint
+moves more than 0.01 rad between checked configurations, at the World's margin) and its endpoints where they
+must be (start_joints; a cutting configuration):
+
+1. **greedy** (`greedy`): from waypoint i, a straight segment to the last waypoint, then halfway back toward i,
+   halving until one is free and shortens the tool path; then on from the waypoint reached. What the augment
+   agent does to its rollout (a few ms: its waypoints are the executed moves).
+2. **goal switching** (`goals`): a straight segment from a waypoint to another valid cutting configuration,
+   when that ends the tool path shorter (a sampler's path ends at whichever goal its tree reached first).
+3. **partial shortcuts** (`patience` > 0): two random points on the path (anywhere along its segments, not only
+   at waypoints; uniform in joint-space arc length) joined straight when that shortens the tool path, until
+   `patience` tries in a row fail or the deadline passes. The points cut segments into pieces the checker
+   samples afresh, so those pieces are checked too.
+
+A candidate is priced, then checked, then measured: the straight-line distance between its tool positions bounds
+its tool length from below; the collision checks go coarse to fine, so a blocked segment (most long ones in
+clutter) is usually rejected after a few; only a free one is measured. Tool positions come from the batched FK
+of `service.sim.kinematics` (PyBullet's one-at-a-time FK made the measuring the larger part of the time).
+Deterministic for a given `rng` until the deadline binds.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from service.sim.kinematics import tool_chain
+from service.sim.world import MOTION_RESOLUTION, World, bisection_order, interpolate
+
+EPS_M = 1e-4
+"""A change shorter than this (m of tool path) is not an improvement."""
+
+
+@dataclass
+class ShortcutResult:
+    joint_path: np.ndarray
+    """(m, dof) the shortened path (the input when nothing was found)."""
+    length_m: float
+    """Its tool path length (the checker's measure)."""
+    raw_length_m: float
+    tried: dict[str, int] = field(default_factory=dict)
+    """Candidates priced per pass (greedy, goal, partial)."""
+    accepted: dict[str, int] = field(default_factory=dict)
+    """Candidates taken per pass."""
+    seconds: float = 0.0
+
+
+class _Path:
+    """A joint path with its per-segment tool lengths, kept in step under edits."""
+
+    def __init__(self, world: World, joint_path: Sequence[Sequence[float]]):
+        self.world = world
+        self.chain = tool_chain(world.spec)
+        self.q = [np.asarray(q, float) for q in joint_path]
+        self.seg = [self.length(a, b) for a, b in zip(self.q[:-1], self.q[1:])]
+
+    def length(self, q0: np.ndarray, q1: np.ndarray) -> float:
+        """Tool path length (m) of the straight joint segment, sampled as the checker samples it."""
+        pos = self.chain.positions(interpolate(q0, q1, MOTION_RESOLUTION))
+        return float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1)))
+
+    def chord(self, q0: np.ndarray, q1: np.ndarray) -> float:
+        """Distance between the tool positions: a lower bound of `length`."""
+        a, b = self.chain.positions(np.stack([q0, q1]))
+        return float(np.linalg.norm(b - a))
+
+    def free(self, q0: np.ndarray, q1: np.ndarray) -> bool:
+        """Is the segment free at the checker's configurations, coarse to fine?"""
+        qs = interpolate(q0, q1, MOTION_RESOLUTION)
+        return not any(self.world.in_collision(qs[k]) for k in bisection_order(len(qs) - 1))
+
+    @property
+    def total(self) -> float:
+        return float(sum(self.seg))
+
+
+def greedy(p: _Path, deadline: float, tried: dict[str, int], accepted: dict[str, int]) -> None:
+    """Pass 1 (module docstring), in place."""
+    q, seg = p.q, p.seg
+    n = len(q)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    out, out_seg, i = [q[0]], [], 0
+    while i < n - 1:
+        nxt, gap, new = i + 1, n - 1 - i, seg[i]
+        while gap > 1 and time.monotonic() < deadline:
+            j = i + gap
+            tried["greedy"] += 1
+            old = cum[j] - cum[i]
+            if p.chord(q[i], q[j]) < old - EPS_M and p.free(q[i], q[j]):
+                length = p.length(q[i], q[j])
+                if length < old - EPS_M:
+                    nxt, new = j, length
+                    accepted["greedy"] += 1
+                    break
+            gap //= 2
+        out.append(q[nxt])
+        out_seg.append(new if nxt > i + 1 else seg[i])
+        i = nxt
+    p.q, p.seg = out, out_seg
+
+
+def switch_goal(p: _Path, goals: Sequence[np.ndarray], deadline: float, tried: dict[str, int],
+                accepted: dict[str, int]) -> None:
+    """Pass 2 (module docstring), in place: the best-priced switch that is free, candidates cheapest bound first."""
+    end = p.q[-1]
+    others = [np.asarray(g, float) for g in goals if np.linalg.norm(np.asarray(g, float) - end) > 1e-9]
+    if not others:
+        return
+    cum = np.concatenate([[0.0], np.cumsum(p.seg)])
+    total = cum[-1]
+    bounds = sorted((cum[i] + p.chord(p.q[i], g), i, gi) for i in range(len(p.q) - 1)
+                    for gi, g in enumerate(others))
+    for bound, i, gi in bounds:
+        if bound >= total - EPS_M or time.monotonic() >= deadline:
+            return
+        tried["goal"] += 1
+        if not p.free(p.q[i], others[gi]):
+            continue
+        length = p.length(p.q[i], others[gi])
+        if cum[i] + length < total - EPS_M:
+            p.q = [*p.q[:i + 1], others[gi]]
+            p.seg = [*p.seg[:i], length]
+            accepted["goal"] += 1
+            return
+
+
+def partial_shortcuts(p: _Path, rng: np.random.Generator, patience: int, deadline: float,
+                      tried: dict[str, int], accepted: dict[str, int]) -> None:
+    """Pass 3 (module docstring), in place."""
+    fails = 0
+    while fails < patience and time.monotonic() < deadline and len(p.q) >= 2:
+        joint = np.array([np.linalg.norm(b - a) for a, b in zip(p.q[:-1], p.q[1:])])
+        cum = np.concatenate([[0.0], np.cumsum(joint)])
+        s_a, s_b = np.sort(rng.uniform(0.0, cum[-1], 2))
+        ia = min(int(np.searchsorted(cum, s_a, side="right")) - 1, len(joint) - 1)
+        ib = min(int(np.searchsorted(cum, s_b, side="right")) - 1, len(joint) - 1)
+        fails += 1
+        if ia == ib or joint[ia] <= 0.0 or joint[ib] <= 0.0:  # within one straight segment already
+            continue
+        tried["partial"] += 1
+        q_a = p.q[ia] + (s_a - cum[ia]) / joint[ia] * (p.q[ia + 1] - p.q[ia])
+        q_b = p.q[ib] + (s_b - cum[ib]) / joint[ib] * (p.q[ib + 1] - p.q[ib])
+        # The chord between the two points bounds the shortcut's length from below; the whole segments they lie
+        # on bound the stretch it replaces from above.
+        chord = p.chord(q_a, q_b)
+        mid = sum(p.seg[ia + 1:ib])
+        if chord >= p.seg[ia] + mid + p.seg[ib] - EPS_M:
+            continue
+        old = p.length(q_a, p.q[ia + 1]) + mid + p.length(p.q[ib], q_b)
+        if chord >= old - EPS_M:
+            continue
+        if not (p.free(q_a, q_b) and p.free(p.q[ia], q_a) and p.free(q_b, p.q[ib + 1])):
+            continue
+        new = p.length(q_a, q_b)
+        if new >= old - EPS_M:
+            continue
+        head, tail = p.length(p.q[ia], q_a), p.length(q_b, p.q[ib + 1])
+        p.q = [*p.q[:ia + 1], q_a, q_b, *p.q[ib + 1:]]
+        p.seg = [*p.seg[:ia], head, new, tail, *p.seg[ib + 1:]]
+        accepted["partial"] += 1
+        fails = 0
+
+
+def shortcut_tool_path(world: World, joint_path: Sequence[Sequence[float]], deadline: float, *,
+                       goals: Sequence[np.ndarray] = (), rng: np.random.Generator | None = None,
+                       patience: int = 0) -> ShortcutResult:
+    """Shorten a valid joint path (n, dof) for its tool path (module docstring): greedy, then goal switching among
+    `goals` (valid cutting configurations), then partial shortcuts until `patience` tries in a row fail (0: none),
+    all stopping at `deadline` (time.monotonic) with what was found."""
+    t0 = time.monotonic()
+    p = _Path(world, joint_path)
+    raw = p.total
+    tried = {"greedy": 0, "goal": 0, "partial": 0}
+    accepted = dict(tried)
+    if len(p.q) >= 3:
+        greedy(p, deadline, tried, accepted)
+    if goals and len(p.q) >= 2:
+        switch_goal(p, goals, deadline, tried, accepted)
+        if accepted["goal"] and len(p.q) >= 3:
+            greedy(p, deadline, tried, accepted)
+    if patience > 0:
+        partial_shortcuts(p, rng if rng is not None else np.random.default_rng(0), patience, deadline, tried,
+                          accepted)
+    # Pieces shorter than the checker's step add nothing but waypoints.
+    keep = [0, *(k for k in range(1, len(p.q)) if np.max(np.abs(p.q[k] - p.q[k - 1])) > 1e-9)]
+    q = np.array([p.q[k] for k in keep])
+    return ShortcutResult(joint_path=q, length_m=p.total, raw_length_m=raw, tried=tried, accepted=accepted,
+                          seconds=time.monotonic() - t0)

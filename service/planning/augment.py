@@ -27,7 +27,12 @@ Path shortcutting (`smooth`, on by default). A successful plan's joint path is s
 shortcuts that are collision-free (checked as every move) and shorten the tool path (`shortcut_result`), in the
 budget left, as the OMPL baselines simplify theirs. It changes neither success nor the steps taken, only the
 waypoints returned; `details.smoothing` keeps the raw rollout's length and waypoint count. On the `experience`
-split it took the median tool path of successes from 0.390 m to 0.301 m (1.38x to 1.09x the straight line).
+split it took the median tool path of successes from 0.390 m to 0.301 m (1.38x to 1.09x the straight line; old
+split, v1 pair). It is the greedy pass of `service.sim.shortcut`; the partial shortcuts `auto`'s sampler stage
+uses are not: on the 13 successes of v2 `experience` (`python -m bench.planners --scenes
+data/scenes-v2/experience --planners augment --leave-one-out`, December 18) they would take the median path from
+0.396 to 0.375 m but the median time from 0.366 to 0.399 s (the greedy pass: a median 0.037 s), against the 0.3 s
+the augment agent is asked to plan in.
 
 Determinism: all randomness (actor samples, GMM draws) comes from the rollout's generator seeded by `seed`, so
 a plan is reproduced exactly when the budget is not binding (a step's rejection loop also stops at

@@ -14,10 +14,11 @@ must be (start_joints; a cutting configuration):
    `patience` tries in a row fail or the deadline passes. The points cut segments into pieces the checker
    samples afresh, so those pieces are checked too.
 
-A candidate is priced, then checked, then measured: the straight-line distance between its tool positions bounds
-its tool length from below; the collision checks go coarse to fine, so a blocked segment (most long ones in
-clutter) is usually rejected after a few; only a free one is measured. Tool positions come from the batched FK
-of `service.sim.kinematics` (PyBullet's one-at-a-time FK made the measuring the larger part of the time).
+A candidate is priced before it is checked: the straight-line distance between its tool positions bounds its
+tool length from below, then its tool length is measured, and only a candidate that would shorten the path is
+checked for collision (coarse to fine, so a blocked segment is usually rejected after a few checks). Tool
+positions come from the batched FK of `service.sim.kinematics`, which makes measuring a segment about twenty times
+cheaper than checking it (PyBullet's one-at-a-time FK had made measuring the larger part of the time).
 Deterministic for a given `rng` until the deadline binds.
 """
 from __future__ import annotations
@@ -56,7 +57,13 @@ class _Path:
         self.world = world
         self.chain = tool_chain(world.spec)
         self.q = [np.asarray(q, float) for q in joint_path]
-        self.seg = [self.length(a, b) for a, b in zip(self.q[:-1], self.q[1:])]
+        samples = [interpolate(a, b, MOTION_RESOLUTION) for a, b in zip(self.q[:-1], self.q[1:])]
+        if samples:  # all segments' samples through the FK at once
+            steps = np.linalg.norm(np.diff(self.chain.positions(np.concatenate(samples)), axis=0), axis=1)
+            ends = np.cumsum([len(x) for x in samples])
+            self.seg = [float(np.sum(steps[a:b - 1])) for a, b in zip(np.concatenate([[0], ends[:-1]]), ends)]
+        else:
+            self.seg = []
 
     def length(self, q0: np.ndarray, q1: np.ndarray) -> float:
         """Tool path length (m) of the straight joint segment, sampled as the checker samples it."""
@@ -90,9 +97,9 @@ def greedy(p: _Path, deadline: float, tried: dict[str, int], accepted: dict[str,
             j = i + gap
             tried["greedy"] += 1
             old = cum[j] - cum[i]
-            if p.chord(q[i], q[j]) < old - EPS_M and p.free(q[i], q[j]):
+            if p.chord(q[i], q[j]) < old - EPS_M:
                 length = p.length(q[i], q[j])
-                if length < old - EPS_M:
+                if length < old - EPS_M and p.free(q[i], q[j]):
                     nxt, new = j, length
                     accepted["greedy"] += 1
                     break
@@ -118,10 +125,8 @@ def switch_goal(p: _Path, goals: Sequence[np.ndarray], deadline: float, tried: d
         if bound >= total - EPS_M or time.monotonic() >= deadline:
             return
         tried["goal"] += 1
-        if not p.free(p.q[i], others[gi]):
-            continue
         length = p.length(p.q[i], others[gi])
-        if cum[i] + length < total - EPS_M:
+        if cum[i] + length < total - EPS_M and p.free(p.q[i], others[gi]):
             p.q = [*p.q[:i + 1], others[gi]]
             p.seg = [*p.seg[:i], length]
             accepted["goal"] += 1
@@ -153,10 +158,8 @@ def partial_shortcuts(p: _Path, rng: np.random.Generator, patience: int, deadlin
         old = p.length(q_a, p.q[ia + 1]) + mid + p.length(p.q[ib], q_b)
         if chord >= old - EPS_M:
             continue
-        if not (p.free(q_a, q_b) and p.free(p.q[ia], q_a) and p.free(q_b, p.q[ib + 1])):
-            continue
         new = p.length(q_a, q_b)
-        if new >= old - EPS_M:
+        if new >= old - EPS_M or not (p.free(q_a, q_b) and p.free(p.q[ia], q_a) and p.free(q_b, p.q[ib + 1])):
             continue
         head, tail = p.length(p.q[ia], q_a), p.length(q_b, p.q[ib + 1])
         p.q = [*p.q[:ia + 1], q_a, q_b, *p.q[ib + 1:]]

@@ -47,11 +47,16 @@ SAMPLER = "rrtconnect"
 """OMPL algorithm of the sampler stage. It stops at its first solution anyway, and RRT-Connect got there in a
 median 0.13 s against AORRTC's 0.64 s (stopped at its first) on the same cross-validation."""
 
-SAMPLER_OPTIONS = {"simplify": False, "shortcut_s": 0.3, "shortcut_patience": 60, "goal_fraction": 0.1}
+SAMPLER_OPTIONS = {"simplify": False, "shortcut_s": 0.3, "shortcut_patience": 60, "goal_fraction": 0.1,
+                   "end_reserve_s": 0.2}
 """`OmplOptions` of the sampler stage beyond the experience goals: no OMPL simplifier (its median 0.51 s on
 RRT-Connect's paths) but the tool-path shortcut for at most 0.3 s (60 failed partial shortcuts in a row end it
 sooner), and goal sampling that may stop at a tenth of the stage's budget once a goal is found (a quarter for the
-plain baselines). Chosen among the variants of README "auto" by the cross-validation of the module docstring."""
+plain baselines). Chosen among the variants of README "auto" by the cross-validation of the module docstring.
+The search ends 0.2 s before the deadline (0.1 s for the plain baselines): a first solution found at the end is
+still verified (p99 0.17 s for RRT-Connect's long unsimplified paths on v2 test-complex, December 18) and its tool
+path computed before the plan is back; with 0.1 s one of those 100 plans came back 0.31 s late (a deadline fix
+seen on a test run, like the OMPL wrapper's own end reserve, not a tuned parameter)."""
 
 
 class AutoPlanner:

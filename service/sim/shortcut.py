@@ -117,12 +117,16 @@ def switch_goal(p: _Path, goals: Sequence[np.ndarray], deadline: float, tried: d
     others = [np.asarray(g, float) for g in goals if np.linalg.norm(np.asarray(g, float) - end) > 1e-9]
     if not others:
         return
+    if time.monotonic() >= deadline:
+        return
     cum = np.concatenate([[0.0], np.cumsum(p.seg)])
     total = cum[-1]
-    bounds = sorted((cum[i] + p.chord(p.q[i], g), i, gi) for i in range(len(p.q) - 1)
-                    for gi, g in enumerate(others))
-    for bound, i, gi in bounds:
-        if bound >= total - EPS_M or time.monotonic() >= deadline:
+    # bound[i, g]: the path's length up to waypoint i plus the chord from it to goal g (all pairs in one batch).
+    here, there = p.chain.positions(np.stack(p.q[:-1])), p.chain.positions(np.stack(others))
+    bound = cum[:-1, None] + np.linalg.norm(here[:, None, :] - there[None, :, :], axis=2)
+    for flat in np.argsort(bound, axis=None):
+        i, gi = np.unravel_index(flat, bound.shape)
+        if bound[i, gi] >= total - EPS_M or time.monotonic() >= deadline:
             return
         tried["goal"] += 1
         length = p.length(p.q[i], others[gi])

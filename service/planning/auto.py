@@ -5,10 +5,10 @@ Within one budget:
 1. **augment**: the augment agent (`AugmentPlanner`: the SAC policy reconstructed with the retrieved
    experience, shortcut) for at most `AUGMENT_STEPS` steps and `AUGMENT_SHARE` of the budget. Its success ends
    the plan (`details.stage = "augment"`): the short, direct motion the learned agent makes.
-2. **sampler**: otherwise RRT-Connect in the time left (OMPL's wrapper ends 0.1 s before the deadline), from
-   `start_joints` *and from every configuration the augment agent reached* (its executed moves are a valid
-   path, `start_path`: a search rooted where the agent got stuck, often a straight motion from a cutting pose,
-   keeps that part of its motion). As `ompl:aorrtc+experience`, the goal set starts with cutting poses drawn
+2. **sampler**: otherwise AORRTC, stopped at its first solution, in the time left (its search ends 0.2 s before
+   the deadline), from `start_joints` *and from every configuration the augment agent reached* (its executed
+   moves are a valid path, `start_path`: a search rooted where the agent got stuck, often a straight motion from
+   a cutting pose, keeps that part of its motion). As `ompl:aorrtc+experience`, the goal set starts with cutting poses drawn
    from the same retrieved experience's pose GMMs of k's cell, IK-solved and validated, then the usual sampling
    of the goal region. The first solution is shortened for the tool path (`service.sim.shortcut`: greedy
    shortcuts, a switch to another configuration of the goal set, partial shortcuts) for at most
@@ -21,8 +21,8 @@ experience is retrieved once). The caller judges the result with the contract's 
 The stage parameters were chosen on the v2 `experience` split (a tuning split: never a test set) by two-fold
 cross-validation: scenes experience-0000..0049 planned with a base of only the other half's experiences
 (`models/experiences.json` filtered by `source_scene_id`), and the other way round, so that no scene met its own
-experience; README "auto" has the variants measured. The choice was then run once more over the whole split
-with `python -m bench.planners --scenes data/scenes-v2/experience --planners ompl:aorrtc,auto --leave-one-out`.
+experience; README "auto" has the variants measured. The sampler's algorithm was then decided on the old split's
+`experience` scenes as well (`SAMPLER`), whose narrow passages the v2 ones do not match.
 """
 from __future__ import annotations
 
@@ -43,32 +43,35 @@ within 0.75 s), the other 6 after 55-85 steps and 0.6-2.1 s; its 85 failures too
 the full 100 steps. With 30 steps the stage's median fell from 0.57 s to 0.27 s, and what the agent reached still
 seeds the sampler (`start_path`)."""
 
-SAMPLER = "rrtconnect"
-"""OMPL algorithm of the sampler stage. It stops at its first solution anyway, and RRT-Connect got there in a
-median 0.13 s against AORRTC's 0.64 s (stopped at its first) on the same cross-validation."""
+SAMPLER = "aorrtc"
+"""OMPL algorithm of the sampler stage (stopped at its first solution). RRT-Connect gets there sooner, but fails
+more often in narrow passages: on the old split's `experience` scenes (the first 50; the shipped v2 base holds
+none of them), `auto` solved 43 with AORRTC, as many as AORRTC alone, and 41 with RRT-Connect (median time 0.86
+vs 0.79 s); on the v2 `experience` cross-validation 97 / 97 of 100, median time 1.21 vs 0.89 s. Success first:
+the plan should never do worse than the sampler alone."""
 
 SAMPLER_OPTIONS = {"simplify": False, "shortcut_s": 0.3, "shortcut_patience": 60, "goal_fraction": 0.1,
                    "end_reserve_s": 0.2}
-"""`OmplOptions` of the sampler stage beyond the experience goals: no OMPL simplifier (its median 0.51 s on
-RRT-Connect's paths) but the tool-path shortcut for at most 0.3 s (60 failed partial shortcuts in a row end it
+"""`OmplOptions` of the sampler stage beyond the experience goals and the stop at the first solution: no OMPL
+simplifier (0.26 s median on AORRTC's first solutions, 0.51 s on RRT-Connect's) but the tool-path shortcut for at most 0.3 s (60 failed partial shortcuts in a row end it
 sooner), and goal sampling that may stop at a tenth of the stage's budget once a goal is found (a quarter for the
 plain baselines). Chosen among the variants of README "auto" by the cross-validation of the module docstring.
 The search ends 0.2 s before the deadline (0.1 s for the plain baselines): a first solution found at the end is
-still verified (p99 0.17 s for RRT-Connect's long unsimplified paths on v2 test-complex, December 18) and its tool
-path computed before the plan is back; with 0.1 s one of those 100 plans came back 0.31 s late (a deadline fix
-seen on a test run, like the OMPL wrapper's own end reserve, not a tuned parameter)."""
+still verified (p99 0.17 s for long unsimplified RRT-Connect paths on v2 test-complex, December 18, when the stage
+used RRT-Connect) and its tool path computed before the plan is back; with 0.1 s one of those 100 plans came back
+0.31 s late (a deadline fix seen on a test run, like the OMPL wrapper's own end reserve, not a tuned parameter)."""
 
 
 class AutoPlanner:
     name = "auto"
 
     def __init__(self, augment_share: float = AUGMENT_SHARE, experience_goals: int = EXPERIENCE_GOALS,
-                 augment_steps: int = AUGMENT_STEPS, **sampler_options):
+                 augment_steps: int = AUGMENT_STEPS, sampler: str = SAMPLER, **sampler_options):
         if not 0.0 < augment_share < 1.0:
             raise ValueError("augment_share must lie in (0, 1)")
         self.augment_share = float(augment_share)
         self.augment = AugmentPlanner(max_steps=int(augment_steps))
-        self.sampler = OmplPlanner(SAMPLER, name=self.name, experience_goals=int(experience_goals),
+        self.sampler = OmplPlanner(sampler, name=self.name, experience_goals=int(experience_goals),
                                    stop_on_first=True, **{**SAMPLER_OPTIONS, **sampler_options})
 
     def warm_up(self, scene: Scene, context) -> None:
@@ -96,3 +99,4 @@ class AutoPlanner:
                                      "reconstruction": first.details.get("reconstruction")}
         result.timing.update(augment_stage=t1 - t0, sampler_stage=t2 - t1)
         return result
+

@@ -98,8 +98,11 @@ def main() -> None:
 
     scene = load_scene(args.scene)
     spec = scene.robot_spec
-    plan = run_plan(get_planner(args.planner), scene, budget_s=args.budget, seed=args.seed,
-                    context=PlanContext.local())
+    planner = get_planner(args.planner)
+    warm = getattr(planner, "warm_up", None)
+    if callable(warm):  # as the harness does: one-off costs (imports, the actor, the world) before the timed plan
+        warm(scene, PlanContext.local())
+    plan = run_plan(planner, scene, budget_s=args.budget, seed=args.seed, context=PlanContext.local())
     check = check_plan(scene, plan.joint_path)
     if not (plan.success and check.success):
         raise SystemExit(f"{args.planner} found no checked path for {scene.id}: {plan.failure} / {check.message}")

@@ -115,9 +115,7 @@ def switch_goal(p: _Path, goals: Sequence[np.ndarray], deadline: float, tried: d
     """Pass 2 (module docstring), in place: the best-priced switch that is free, candidates cheapest bound first."""
     end = p.q[-1]
     others = [np.asarray(g, float) for g in goals if np.linalg.norm(np.asarray(g, float) - end) > 1e-9]
-    if not others:
-        return
-    if time.monotonic() >= deadline:
+    if not others or time.monotonic() >= deadline:
         return
     cum = np.concatenate([[0.0], np.cumsum(p.seg)])
     total = cum[-1]

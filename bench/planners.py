@@ -251,7 +251,7 @@ def _context(scene_id: str | None = None):
     if _worker["leave_one_out"] and scene_id is not None:
         if scene_id not in _worker["bases"]:
             _worker["bases"][scene_id] = ExperienceBase.from_experiences(
-                e for e in _worker["experiences"] if e.source_scene_id != scene_id)
+                base.load(i) for i, source in base.scene_of.items() if source != scene_id)
         base = _worker["bases"][scene_id]
     return PlanContext.local(_worker["model"], base, worlds=_worker["worlds"])
 
@@ -272,12 +272,6 @@ def _init_worker(warm_scene: str, planner_names: list[str], margin: float, model
     _worker["model"] = model
     _worker["base"] = ExperienceBase.from_file(base) if base else ExperienceBase.from_experiences([])
     _worker["leave_one_out"], _worker["bases"] = leave_one_out, {}
-    if leave_one_out:
-        from service.experience.build import load_base_file
-        from service.experience.experience import Experience
-
-        _worker["experiences"] = [Experience.from_dict(d, validate=False) for d in load_base_file(base)] \
-            if base else []
     _worker["planners"] = {}
     scene = load_scene(warm_scene)
     for name in planner_names:

@@ -71,15 +71,15 @@ SMOOTH_RESERVE_S = 0.02
 """Budget (s) left untouched by path shortcutting, for the caller's bookkeeping."""
 
 
-def shortcut_result(result: PlanResult, world: World, deadline: float, **options: Any) -> None:
-    """Shortcut a successful plan's joint path in place (`service.sim.shortcut.shortcut_tool_path`, greedy unless
-    `options` ask for more) where that shortens its tool path; details["smoothing"] keeps the raw path's length
-    and waypoint count, timing["smoothing"] the time taken."""
-    short = shortcut_tool_path(world, result.joint_path, deadline, **options)
+def shortcut_result(result: PlanResult, world: World, deadline: float) -> None:
+    """Shortcut a successful plan's joint path in place (the greedy pass of
+    `service.sim.shortcut.shortcut_tool_path`) where that shortens its tool path; details["smoothing"] keeps the
+    raw path's length and waypoint count, timing["smoothing"] the time taken."""
+    short = shortcut_tool_path(world, result.joint_path, deadline)
     info = {"raw_path_length_m": float(result.path_length_m), "raw_waypoints": len(result.joint_path),
             "waypoints": len(short.joint_path), "segments_tried": sum(short.tried.values()),
             "seconds": short.seconds}
-    if short.accepted and sum(short.accepted.values()):
+    if sum(short.accepted.values()):
         length = tool_path_length(world, short.joint_path)
         if length < float(result.path_length_m):
             result.joint_path = short.joint_path.tolist()

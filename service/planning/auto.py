@@ -8,11 +8,12 @@ Within one budget:
 2. **sampler**: otherwise AORRTC, stopped at its first solution, in the time left (its search ends 0.2 s before
    the deadline), from `start_joints` *and from every configuration the augment agent reached* (its executed
    moves are a valid path, `start_path`: a search rooted where the agent got stuck, often a straight motion from
-   a cutting pose, keeps that part of its motion). As `ompl:aorrtc+experience`, the goal set starts with cutting poses drawn
-   from the same retrieved experience's pose GMMs of k's cell, IK-solved and validated, then the usual sampling
-   of the goal region. The first solution is shortened for the tool path (`service.sim.shortcut`: greedy
-   shortcuts, a switch to another configuration of the goal set, partial shortcuts) for at most
-   `SAMPLER_OPTIONS["shortcut_s"]` (`details.stage = "sampler"`; `details.start_path`, `details.shortcut`).
+   a cutting pose, keeps that part of its motion). As `ompl:aorrtc+experience`, the goal set starts with
+   cutting poses drawn from the same retrieved experience's pose GMMs of k's cell, IK-solved and validated, then
+   the usual sampling of the goal region. The first solution is shortened for the tool path
+   (`service.sim.shortcut`: greedy shortcuts, a switch to another configuration of the goal set, partial
+   shortcuts) for at most `SAMPLER_OPTIONS["shortcut_s"]` (`details.stage = "sampler"`; `details.start_path`,
+   `details.shortcut`).
 
 Both stages plan in the context's planning World (one margin, one goal region) and share its retrieval (the
 experience is retrieved once). The caller judges the result with the contract's checker as for every planner.
@@ -53,9 +54,10 @@ the plan should never do worse than the sampler alone."""
 SAMPLER_OPTIONS = {"simplify": False, "shortcut_s": 0.3, "shortcut_patience": 60, "goal_fraction": 0.1,
                    "end_reserve_s": 0.2}
 """`OmplOptions` of the sampler stage beyond the experience goals and the stop at the first solution: no OMPL
-simplifier (0.26 s median on AORRTC's first solutions, 0.51 s on RRT-Connect's) but the tool-path shortcut for at most 0.3 s (60 failed partial shortcuts in a row end it
-sooner), and goal sampling that may stop at a tenth of the stage's budget once a goal is found (a quarter for the
-plain baselines). Chosen among the variants of README "auto" by the cross-validation of the module docstring.
+simplifier (0.26 s median on AORRTC's first solutions, 0.51 s on RRT-Connect's) but the tool-path shortcut for
+at most 0.3 s (60 failed partial shortcuts in a row end it sooner), and goal sampling that may stop at a tenth of
+the stage's budget once a goal is found (a quarter for the plain baselines). Chosen among the variants of README
+"auto" by the cross-validation of the module docstring.
 The search ends 0.2 s before the deadline (0.1 s for the plain baselines): a first solution found at the end is
 still verified (p99 0.17 s for long unsimplified RRT-Connect paths on v2 test-complex, December 18, when the stage
 used RRT-Connect) and its tool path computed before the plan is back; with 0.1 s one of those 100 plans came back

@@ -4,8 +4,8 @@
 a shortcut needs the tool positions of hundreds of configurations along a segment, so `ToolChain` computes them
 all at once with NumPy from the same URDF: the joints from the base link to the tool link (origin xyz/rpy, axis;
 revolute and fixed joints), with the base at the world origin as `World` loads it: about thirty times faster for
-300 configurations. It agrees with `World.fk` to 1e-6 m (PyBullet reports float32; tests/test_shortcut.py); PyBullet stays
-the reference wherever a result is judged.
+300 configurations. It agrees with `World.fk` to 1e-6 m (PyBullet reports float32; tests/test_shortcut.py);
+PyBullet stays the reference wherever a result is judged.
 """
 from __future__ import annotations
 

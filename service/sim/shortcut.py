@@ -16,10 +16,10 @@ must be (start_joints; a cutting configuration):
 
 A candidate is priced before it is checked: the straight-line distance between its tool positions bounds its
 tool length from below, then its tool length is measured, and only a candidate that would shorten the path is
-checked for collision (coarse to fine, so a blocked segment is usually rejected after a few checks). Tool
-positions come from the batched FK of `service.sim.kinematics`, which makes measuring a segment about twenty times
-cheaper than checking it (PyBullet's one-at-a-time FK had made measuring the larger part of the time).
-Deterministic for a given `rng` until the deadline binds.
+checked for collision (`World.motion_free`, coarse to fine, so a blocked segment is usually rejected after a few
+checks). Tool positions come from the batched FK of `service.sim.kinematics`, which makes measuring a segment
+about twenty times cheaper than checking it (PyBullet's one-at-a-time FK had made measuring the larger part of
+the time). Deterministic for a given `rng` until the deadline binds.
 """
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ from typing import Sequence
 import numpy as np
 
 from service.sim.kinematics import tool_chain
-from service.sim.world import MOTION_RESOLUTION, World, bisection_order, interpolate
+from service.sim.world import MOTION_RESOLUTION, World, interpolate
 
 EPS_M = 1e-4
 """A change shorter than this (m of tool path) is not an improvement."""
@@ -75,11 +75,6 @@ class _Path:
         a, b = self.chain.positions(np.stack([q0, q1]))
         return float(np.linalg.norm(b - a))
 
-    def free(self, q0: np.ndarray, q1: np.ndarray) -> bool:
-        """Is the segment free at the checker's configurations, coarse to fine?"""
-        qs = interpolate(q0, q1, MOTION_RESOLUTION)
-        return not any(self.world.in_collision(qs[k]) for k in bisection_order(len(qs) - 1))
-
     @property
     def total(self) -> float:
         return float(sum(self.seg))
@@ -99,7 +94,7 @@ def greedy(p: _Path, deadline: float, tried: dict[str, int], accepted: dict[str,
             old = cum[j] - cum[i]
             if p.chord(q[i], q[j]) < old - EPS_M:
                 length = p.length(q[i], q[j])
-                if length < old - EPS_M and p.free(q[i], q[j]):
+                if length < old - EPS_M and p.world.motion_free(q[i], q[j]):
                     nxt, new = j, length
                     accepted["greedy"] += 1
                     break
@@ -128,7 +123,7 @@ def switch_goal(p: _Path, goals: Sequence[np.ndarray], deadline: float, tried: d
             return
         tried["goal"] += 1
         length = p.length(p.q[i], others[gi])
-        if cum[i] + length < total - EPS_M and p.free(p.q[i], others[gi]):
+        if cum[i] + length < total - EPS_M and p.world.motion_free(p.q[i], others[gi]):
             p.q = [*p.q[:i + 1], others[gi]]
             p.seg = [*p.seg[:i], length]
             accepted["goal"] += 1
@@ -161,7 +156,8 @@ def partial_shortcuts(p: _Path, rng: np.random.Generator, patience: int, deadlin
         if chord >= old - EPS_M:
             continue
         new = p.length(q_a, q_b)
-        if new >= old - EPS_M or not (p.free(q_a, q_b) and p.free(p.q[ia], q_a) and p.free(q_b, p.q[ib + 1])):
+        free = p.world.motion_free
+        if new >= old - EPS_M or not (free(q_a, q_b) and free(p.q[ia], q_a) and free(q_b, p.q[ib + 1])):
             continue
         head, tail = p.length(p.q[ia], q_a), p.length(q_b, p.q[ib + 1])
         p.q = [*p.q[:ia + 1], q_a, q_b, *p.q[ib + 1:]]

@@ -348,11 +348,11 @@ class World:
     def motion_free(self, q0: np.ndarray, q1: np.ndarray, resolution: float = MOTION_RESOLUTION,
                     margin: float | None = None) -> bool:
         """Is the straight joint-space segment q0 -> q1 collision-free at <= `resolution` rad steps?
-        q0 itself is not checked (it is where the robot already is)."""
-        for q in interpolate(q0, q1, resolution)[1:]:
-            if self.in_collision(q, margin):
-                return False
-        return True
+        q0 itself is not checked (it is where the robot already is). The configurations are checked coarse to
+        fine (`bisection_order`): the same set, so the same answer, but a blocked segment is usually found
+        blocked after a few checks."""
+        qs = interpolate(q0, q1, resolution)
+        return not any(self.in_collision(qs[k], margin) for k in bisection_order(len(qs) - 1))
 
     def is_cutting_pose(self, q: np.ndarray) -> bool:
         """Is the tool at q inside the World's goal region?"""

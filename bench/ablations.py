@@ -86,9 +86,11 @@ def _context(model: str, experiences: Sequence[Experience], features, rank: int 
 
 def run_plan(planner, scene: Scene, budget_s: float, seed: int, study: str, split: str, setting: str,
              context) -> PlanRow:
+    from service.agent.extension import forget_choices
     from service.planning.context import run_plan as plan_in_context
     from service.sim.checker import check_plan
 
+    forget_choices()  # every plan pays for its own approach choice (bench.planners does the same)
     res = plan_in_context(planner, scene, budget_s=budget_s, seed=seed, context=context)
     checked = bool(res.success and check_plan(scene, res.joint_path).success)
     dec = res.details.get("decisions") or []

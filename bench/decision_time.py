@@ -7,7 +7,9 @@ agent inside a risk cell also the experience samples, the virtual executions of 
 rejection loop) plus the virtual execution of the chosen action when the chooser did not already do it. That is
 the time from an observation to a move that has been checked for IK and collisions, i.e. what a robot waits for
 per step. Both agents run the same scenes with the same seed and budget; the augment agent retrieves its
-experience from the base once per plan (retrieval is reported separately, it is not a per-step cost).
+experience from the base once per plan (retrieval is reported separately, it is not a per-step cost), and an actor
+with a per-scene observation extension computes it once per plan (`extension_per_plan`: for the shipped actor the
+approach choice, `service.agent.extension`).
 
 Writes runs/bench/decision_time_<split>.json and .csv (one row per step: planner, scene, step, seconds,
 in_risk_cell, source, rejections) and prints p50/p99 (ms), also for the augment agent's in-cell steps only.
@@ -37,6 +39,7 @@ def _stats(x: Sequence[float]) -> dict[str, float]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from service.agent.extension import forget_choices
     from service.planning.augment import AugmentPlanner, augment_chooser
     from service.planning.context import PlanContext
 
@@ -53,7 +56,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     augment = AugmentPlanner()
     rows = []
     per = {"original": [], "augment": [], "augment_in_cell": [], "augment_outside": []}
-    retrieval = []
+    retrieval, extension = [], []
     for p in paths:
         scene = load_scene(str(p))
         context = PlanContext.local(args.model, args.base)
@@ -64,8 +67,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name, chooser in (("original", policy_chooser(policy)),
                               ("augment", augment_chooser(policy, experience, augment.params))):
             samples: list[tuple[float, object]] = []
-            PolicyRollout(chooser, name, on_step=lambda dt, d: samples.append((dt, d)), fan=policy.fan).run(
-                scene, context.world(scene), args.budget, args.seed)
+            forget_choices()  # each plan chooses its approach itself (a per-plan cost, reported apart)
+            result = PolicyRollout(chooser, name, on_step=lambda dt, d: samples.append((dt, d)),
+                                   obs_extension=policy.obs_extension).run(scene, context.world(scene), args.budget,
+                                                                           args.seed)
+            if name == "original" and policy.obs_extension != "none":
+                extension.append(result.timing["extension"])
             for i, (dt, decision) in enumerate(samples):
                 rows.append({"planner": name, "scene_id": scene.id, "step": i, "seconds": dt,
                              "in_risk_cell": bool(decision.in_risk_cell), "source": decision.source,
@@ -75,6 +82,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     per["augment_in_cell" if decision.in_risk_cell else "augment_outside"].append(dt)
     table = {k: _stats(v) for k, v in per.items()}
     table["retrieval_per_plan"] = _stats(retrieval)
+    table["extension_per_plan"] = _stats(extension)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stem = out / f"decision_time_{args.split}"

@@ -285,6 +285,7 @@ def run_one(scene_path: str, planner_name: str, budget_s: float, seed: int) -> d
     """Plan one scene with one planner and judge it; never raises (errors are recorded)."""
     import traceback
 
+    from service.agent.extension import forget_choices
     from service.planning.context import run_plan
     from service.scene.models import load_scene
     from service.sim.checker import check_plan
@@ -298,6 +299,7 @@ def run_one(scene_path: str, planner_name: str, budget_s: float, seed: int) -> d
         context = _context(scene.id)
         world = context.world(scene)
         rec["start_distance_m"] = float(np.linalg.norm(world.fk(np.asarray(scene.start_joints)).position - scene.k))
+        forget_choices()  # every plan pays for its own approach choice, whichever planner made one before
         t_plan = time.perf_counter()
         result = run_plan(_worker["planners"][planner_name], scene, budget_s=budget_s, seed=seed, context=context)
         rec["plan_wall_s"] = time.perf_counter() - t_plan

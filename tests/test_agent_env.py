@@ -147,26 +147,48 @@ def test_seeded_reset_and_step_are_deterministic(scene, generated):
     np.testing.assert_array_equal(a, b)
 
 
-def test_fan_extends_the_observation_without_changing_the_first_20(scene, env):
+@pytest.mark.parametrize("kind", ["fan", "approach"])
+def test_an_extension_extends_the_observation_without_changing_the_first_20(scene, env, kind):
+    from service.agent.extension import scene_extension
     from service.scene.frames import scene_frame
 
-    fan_env = PickEnv([scene], seed=0, max_steps=50, fan=True)
+    ext_env = PickEnv([scene], seed=0, max_steps=50, obs_extension=kind)
     try:
         a, _ = env.reset(seed=3)
-        b, _ = fan_env.reset(seed=3)
-        assert b.shape == (ob.EXT_OBS_DIM,) and fan_env.observation_space.contains(b)
-        expected_fan = ob.fan_features(scene, scene_frame(scene))
+        b, _ = ext_env.reset(seed=3)
+        assert b.shape == (ob.obs_dim(kind),) and ext_env.observation_space.contains(b)
+        expected = scene_extension(kind, ext_env.world, scene_frame(scene))
         rng = np.random.default_rng(1)
         for _ in range(5):
-            assert np.array_equal(a, b[: ob.OBS_DIM]) and np.array_equal(b[ob.FAN], expected_fan)
+            assert np.array_equal(a, b[: ob.OBS_DIM]) and np.array_equal(b[ob.OBS_DIM:], expected)
             action = rng.uniform(-1, 1, 7).astype(np.float32)
             a, *_ = env.step(action)
-            b, *_ = fan_env.step(action)
+            b, *_ = ext_env.step(action)
     finally:
-        fan_env.close()
+        ext_env.close()
 
 
-def test_planners_feed_the_fan_to_an_actor_trained_with_it(scene, tmp_path):
+def test_the_approach_extension_is_the_demonstrators_choice(scene):
+    from service.agent.extension import chosen_approach, scene_extension
+    from service.agent.scripted import choose_approach
+    from service.scene.frames import scene_frame
+    from service.sim.world import PLANNING
+
+    frame = scene_frame(scene)
+    with PLANNING.build(scene) as world:
+        choice = choose_approach(world, frame).approach
+        extra = scene_extension("approach", world, frame)
+        assert chosen_approach(world, frame) is chosen_approach(world, frame)  # memoised per scene content
+    assert extra.shape == (ob.APPROACH_DIM,) and np.all(np.abs(extra) <= 1.0)
+    np.testing.assert_allclose(extra[:3], choice.direction, atol=1e-6)
+    np.testing.assert_allclose(extra[3:], choice.rolls[0], atol=1e-6)
+    assert abs(float(np.linalg.norm(extra[:3])) - 1.0) < 1e-6
+
+
+@pytest.mark.parametrize("kind", ["fan", "approach"])
+def test_planners_feed_the_extension_to_an_actor_trained_with_it(scene, tmp_path, kind):
+    import json
+
     import torch
 
     from service.agent.policy import Actor, save_actor
@@ -174,11 +196,54 @@ def test_planners_feed_the_fan_to_an_actor_trained_with_it(scene, tmp_path):
     from service.planning.policy import OriginalPlanner
 
     torch.manual_seed(0)
-    path, _ = save_actor(Actor(ob.EXT_OBS_DIM), tmp_path / "fan-actor.pt")
+    path, meta = save_actor(Actor(ob.obs_dim(kind), obs_extension=kind), tmp_path / f"{kind}-actor.pt")
+    assert json.loads(meta.read_text())["obs_extension"] == kind
     context = PlanContext.local(str(path))
-    assert context.policy().fan
+    assert context.policy().obs_extension == kind
     planner = OriginalPlanner(max_steps=5)
     planner.warm_up(scene, context)
     result = planner.plan(scene, budget_s=5.0, seed=0, context=context)
     # a 20-D observation would not even pass the first layer; five steps (patience is 8) or a success
     assert result.steps == 5 or result.success
+    assert ("extension" in result.timing) and (kind != "approach" or result.timing["extension"] > 0.0)
+
+
+def test_an_actor_saved_without_its_extension_is_told_by_its_input_size():
+    from service.agent.policy import Actor
+
+    assert Actor(ob.OBS_DIM).obs_extension == "none" and Actor(ob.EXT_OBS_DIM).obs_extension == "fan"
+    with pytest.raises(ValueError, match="obs_extension"):
+        Actor(ob.OBS_DIM, obs_extension="approach")
+
+
+def test_the_approach_choice_stops_at_its_deadline_and_is_not_kept(scene):
+    import time
+
+    import torch
+
+    from service.agent import extension
+    from service.agent.policy import Actor, ActorPolicy
+    from service.agent.rollout import PolicyRollout, policy_chooser
+    from service.agent.scripted import choose_approach
+    from service.scene.frames import scene_frame
+    from service.sim.world import PLANNING
+
+    frame = scene_frame(scene)
+    with PLANNING.build(scene) as world:
+        full = choose_approach(world, frame)
+        assert not full.truncated
+        t0 = time.monotonic()
+        cut = choose_approach(world, frame, deadline=t0)
+        assert cut.truncated and cut.poses == 0 and cut.dry_runs == 0 and cut.approach.theta == 0.0
+        assert time.monotonic() - t0 < 0.5 * full.time_s
+        extension.forget_choices()
+        extension.chosen_approach(world, frame, deadline=time.monotonic())
+        assert len(extension._choices) == 0  # a cut-short choice is not memoised
+        # a plan whose budget is spent by the choice ends as a timeout, on time
+        torch.manual_seed(0)
+        policy = ActorPolicy(Actor(ob.obs_dim("approach"), obs_extension="approach"))
+        rollout = PolicyRollout(policy_chooser(policy), "original", obs_extension="approach")
+        budget = 0.2 * full.time_s
+        t0 = time.monotonic()
+        plan = rollout.run(scene, world, budget_s=budget, seed=0)
+        assert plan.failure.value == "timeout" and time.monotonic() - t0 < budget + 0.1

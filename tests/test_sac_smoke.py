@@ -11,7 +11,9 @@ from service.dataset.generator import generate_scene, scene_rng
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "models" / "actor.pt"
-FIXED_SCENE = ROOT / "data" / "scenes" / "test-simple" / "test-simple-0000.json"
+FIXED_SCENE = ROOT / "data" / "scenes-v2" / "train" / "train-0000.json"
+"""A scene of the shipped actor's own training split (v2 `train`): the test is that the shipped actor loads, observes
+what it was trained with and plans deterministically, not how far it generalises (the benchmarks measure that)."""
 
 
 def test_short_training_run_lowers_the_critic_loss(tmp_path, monkeypatch):
@@ -59,6 +61,41 @@ def test_short_training_run_lowers_the_critic_loss(tmp_path, monkeypatch):
     policy = load_actor(run_dir / "final-actor.pt")
     a = policy.act(np.zeros(20, np.float32))
     assert a.shape == (7,) and np.all(np.abs(a) <= 1.0)
+
+
+def test_training_with_the_approach_observed_labels_and_observes_one_choice(tmp_path, monkeypatch):
+    import torch
+
+    from service.agent.extension import scene_extension
+    from service.agent.observation import OBS_DIM, obs_dim
+    from service.agent.policy import load_actor
+    from service.agent.sac import Args, train
+    from service.scene.frames import scene_frame
+    from service.scene.models import load_scene
+    from service.sim.world import PLANNING
+
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    g = generate_scene(scene_rng(0, "pytest-sac", 0), "simple", "pytest-sac-0")
+    (scenes / f"{g.scene.id}.json").write_text(g.to_json())
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ValueError, match="approach_choice"):
+        train(Args(run="bad", obs_extension="approach", approach_choice=False, scenes=str(scenes)))
+    args = Args(run="smoke-approach", seed=0, episodes=1, scenes=str(scenes), eval_sets=(str(scenes),),
+                val_sets=(str(scenes),), eval_scenes=1, max_steps=15, num_envs=1, buffer_size=10_000,
+                batch_size=32, hidden=(32, 32), demo_noisy_passes=0, bc_steps=20, critic_warmup_steps=20,
+                checkpoint_every=1, eval_every=1, log_every_s=1e9, obs_extension="approach")
+    run_dir = train(args)
+    replay = torch.load(run_dir / "replay.pt", weights_only=False)
+    scene = load_scene(str(scenes / "pytest-sac-0.json"))
+    with PLANNING.build(scene) as world:
+        expected = scene_extension("approach", world, scene_frame(scene))
+    for part in ("demo", "online"):
+        obs = replay[part]["obs"]
+        assert obs.shape[1] == obs_dim("approach")
+        np.testing.assert_array_equal(obs[:, OBS_DIM:], np.broadcast_to(expected, (len(obs), len(expected))))
+    policy = load_actor(run_dir / "final-actor.pt")
+    assert policy.obs_extension == "approach"
 
 
 @pytest.mark.skipif(not MODEL.exists() or not FIXED_SCENE.exists(), reason="no shipped actor or scenes yet")

@@ -1,7 +1,7 @@
 """Gymnasium environment of the original agent: one picking scene per episode (paper §3.2).
 
-Observation and action: `service.agent.observation` (20-D, or 56-D with the clearance fan when
-`fan=True`; 7-D action; both in the target frame T_k).
+Observation and action: `service.agent.observation` (20-D, longer with a per-scene extension,
+`obs_extension`: `service.agent.extension`; 7-D action; both in the target frame T_k).
 
 Reward (method decisions §2): the paper's five terms of `service.sim.reward`, all penalties, with
 lambda_1..3 = 1/3 and the distance normalised by D_NORM = 0.1 m, computed at the state after the step:
@@ -38,7 +38,8 @@ from typing import Any, Sequence
 import gymnasium as gym
 import numpy as np
 
-from service.agent.observation import ACT_DIM, GAMMA, LAMBDA, action_to_world, fan_features, obs_dim, observe
+from service.agent.extension import scene_extension
+from service.agent.observation import ACT_DIM, GAMMA, LAMBDA, action_to_world, obs_dim, observe
 from service.lru import LRU
 from service.scene.frames import TargetFrame, scene_frame
 from service.scene.geometry import z_axis
@@ -94,7 +95,7 @@ class PickEnv(gym.Env):
 
     def __init__(self, scenes: Sequence[Scene], seed: int | None = None, max_steps: int = MAX_STEPS,
                  world_cache: int = 1, success_bonus: float = SUCCESS_BONUS, world_config: WorldConfig = PLANNING,
-                 fan: bool = False):
+                 obs_extension: str = "none"):
         if not scenes:
             raise ValueError("PickEnv needs at least one scene")
         self.scenes = list(scenes)
@@ -102,13 +103,13 @@ class PickEnv(gym.Env):
         self.max_steps = int(max_steps)
         self.success_bonus = float(success_bonus)
         self.world_config = world_config
-        self.fan = bool(fan)
-        self.observation_space = gym.spaces.Box(-1.0, 1.0, (obs_dim(self.fan),), np.float32)
+        self.obs_extension = obs_extension
+        self.observation_space = gym.spaces.Box(-1.0, 1.0, (obs_dim(obs_extension),), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)
         self._worlds: LRU[str, World] = LRU(max(1, int(world_cache)), on_evict=World.close)
         self._frames: dict[str, TargetFrame] = {}
-        self._fans: dict[str, np.ndarray] = {}
-        self.fan_obs: np.ndarray | None = None
+        self._extras: dict[str, np.ndarray | None] = {}
+        self.extra_obs: np.ndarray | None = None
         self.world: World | None = None
         self.frame: TargetFrame | None = None
         self.q: np.ndarray | None = None
@@ -125,13 +126,11 @@ class PickEnv(gym.Env):
             self._frames[scene.id] = scene_frame(scene)
         return self._frames[scene.id]
 
-    def fan_for(self, scene: Scene) -> np.ndarray | None:
-        """The scene's clearance fan as observed (computed once per scene), or None without the extension."""
-        if not self.fan:
-            return None
-        if scene.id not in self._fans:
-            self._fans[scene.id] = fan_features(scene, self.frame_for(scene))
-        return self._fans[scene.id]
+    def extra_for(self, scene: Scene) -> np.ndarray | None:
+        """The scene's observation extension (computed once per scene), or None without one."""
+        if scene.id not in self._extras:
+            self._extras[scene.id] = scene_extension(self.obs_extension, self.world_for(scene), self.frame_for(scene))
+        return self._extras[scene.id]
 
     @property
     def scene(self) -> Scene:
@@ -151,11 +150,11 @@ class PickEnv(gym.Env):
         scene = self.scenes[i]
         self.world = self.world_for(scene)
         self.frame = self.frame_for(scene)
-        self.fan_obs = self.fan_for(scene)
+        self.extra_obs = self.extra_for(scene)
         start = options.get("start_q")
         self.q = np.asarray(scene.start_joints if start is None else start, float).copy()
         self.steps = 0
-        obs = observe(self.world, self.q, False, self.frame, self.fan_obs)
+        obs = observe(self.world, self.q, False, self.frame, self.extra_obs)
         return obs, {"scene_id": scene.id, "scene_index": i, "q": self.q.copy()}
 
     def step(self, action):
@@ -168,7 +167,7 @@ class PickEnv(gym.Env):
         self.steps += 1
         terminated = success
         truncated = (not terminated) and self.steps >= self.max_steps
-        obs = observe(self.world, self.q, not ex.valid, self.frame, self.fan_obs)
+        obs = observe(self.world, self.q, not ex.valid, self.frame, self.extra_obs)
         info.update(status=ex.status.value, success=success, scene_id=self.scene.id, q=self.q.copy())
         return obs, float(reward), terminated, truncated, info
 

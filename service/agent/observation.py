@@ -15,14 +15,18 @@ index       size  content
 15          1     alpha: (alpha - pi/2) / (pi/2), alpha = angle(z_tool, v_b1); 0 is the ideal cutting angle
 16:19       3     v_b2 (main branch direction) in T_k
 19          1     collision: 1 if the previous move was rejected (collision, or no valid IK), else 0
-20:56       36    optional clearance fan (an actor with obs_dim EXT_OBS_DIM): 2 free / FAN_RANGE - 1 per ray
-                  of `service.scene.features.clearance_fan`, which depends on the scene only
+20:        ..    optional per-scene extension (`EXTENSIONS`; an actor's `obs_extension`), computed once per
+                  scene by `service.agent.extension.scene_extension`:
+                  "fan" (36): 2 free / FAN_RANGE - 1 per ray of `service.scene.features.clearance_fan`;
+                  "approach" (7): the cutting approach `scripted.choose_approach` picks for the scene, as the
+                  unit direction from k to the pre-cut point (3) and the preferred cutting orientation (4),
+                  both in T_k (`approach_features`)
 ==========  ====  ==========================================================================================
 
-The clearance fan is an optional deviation from the paper's 20-D observation (docs/agent-v2.md §4, §6): the
-demonstrator chooses its cutting approach by the clearance around k, which the 20 values do not show. At the
-behaviour-cloning stage it did not help, so the shipped actor observes the 20 values only. The fan depends on
-the scene alone and is computed once per scene.
+The extensions are optional deviations from the paper's 20-D observation (docs/agent-v2.md §4, §6, §7): the
+demonstrator chooses its cutting approach by the clearance and reachability around k, which the 20 values do
+not show. The fan (what the clearance is) did not help at the behaviour-cloning stage; the approach (what the
+demonstrator made of it) is ablated in docs/agent-v2.md §7.
 
 Action (7,) in T_k: dp = action[0:3] is a displacement clipped to [-1, 1]^3 and scaled by LAMBDA
 (p' = p + LAMBDA dp); action[3:7] is a target orientation in T_k, normalised here and reached by SLERP
@@ -42,6 +46,9 @@ from service.sim.reward import D_NORM, cutting_angle
 
 OBS_DIM = 20
 FAN_DIM = FAN_AZIMUTHS * len(FAN_HEIGHTS)
+APPROACH_DIM = 7
+EXTENSIONS = {"none": 0, "fan": FAN_DIM, "approach": APPROACH_DIM}
+"""Observation extensions by name -> their length."""
 EXT_OBS_DIM = OBS_DIM + FAN_DIM
 ACT_DIM = 7
 
@@ -75,9 +82,19 @@ def canonical_quat(q: np.ndarray) -> np.ndarray:
     return -q if q[3] < 0 else q
 
 
-def obs_dim(fan: bool) -> int:
-    """Length of the observation with or without the clearance fan."""
-    return EXT_OBS_DIM if fan else OBS_DIM
+def obs_dim(extension: str = "none") -> int:
+    """Length of the observation with the named extension (`EXTENSIONS`)."""
+    if extension not in EXTENSIONS:
+        raise ValueError(f"unknown observation extension {extension!r}; known: {sorted(EXTENSIONS)}")
+    return OBS_DIM + EXTENSIONS[extension]
+
+
+def extension_of(dim: int) -> str:
+    """The extension of an observation of length `dim` (actors saved before `obs_extension` was recorded)."""
+    for name, n in EXTENSIONS.items():
+        if OBS_DIM + n == dim:
+            return name
+    raise ValueError(f"no observation extension gives {dim} inputs")
 
 
 def fan_features(scene, frame: TargetFrame) -> np.ndarray:
@@ -85,10 +102,17 @@ def fan_features(scene, frame: TargetFrame) -> np.ndarray:
     return (2.0 * clearance_fan(scene, frame) / FAN_RANGE - 1.0).astype(np.float32)
 
 
+def approach_features(direction: np.ndarray, roll: np.ndarray) -> np.ndarray:
+    """(APPROACH_DIM,) float32 in [-1, 1]: a cutting approach as observed, its unit direction (3,) from k to the
+    pre-cut point and its preferred cutting orientation (4,, scalar-last), both in T_k."""
+    return np.concatenate([normalize(np.asarray(direction, float)),
+                           canonical_quat(np.asarray(roll, float))]).astype(np.float32)
+
+
 def observe(world, q: np.ndarray, collision: bool, frame: TargetFrame | None = None,
-            fan: np.ndarray | None = None) -> np.ndarray:
+            extra: np.ndarray | None = None) -> np.ndarray:
     """The observation at configuration q of `world`'s scene (table in the module docstring): (20,), or
-    (EXT_OBS_DIM,) when `fan` (the scene's `fan_features`, computed once per scene) is given.
+    (20 + len(extra),) when `extra` (the scene's extension, `service.agent.extension.scene_extension`) is given.
 
     `frame` may be passed to skip recomputing T_k (it is `scene_frame(world.scene)`).
     """
@@ -104,7 +128,7 @@ def observe(world, q: np.ndarray, collision: bool, frame: TargetFrame | None = N
     q_local = canonical_quat(frame.quat_to_local(pose.quaternion))
     d = float(np.linalg.norm(pose.position - scene.k))
     alpha = cutting_angle(z_axis(pose.quaternion), scene.v_b1)
-    obs = np.empty(OBS_DIM if fan is None else EXT_OBS_DIM, dtype=np.float32)
+    obs = np.empty(OBS_DIM + (0 if extra is None else len(extra)), dtype=np.float32)
     obs[JOINTS] = 2.0 * (q - lo) / (hi - lo) - 1.0
     obs[POS] = np.clip(p_local / POS_SCALE, -1.0, 1.0)
     obs[QUAT] = q_local
@@ -112,8 +136,8 @@ def observe(world, q: np.ndarray, collision: bool, frame: TargetFrame | None = N
     obs[ALPHA] = (alpha - math.pi / 2) / (math.pi / 2)
     obs[VB2] = frame.vector_to_local(scene.v_b2)
     obs[COLLISION] = 1.0 if collision else 0.0
-    if fan is not None:
-        obs[FAN] = fan
+    if extra is not None:
+        obs[OBS_DIM:] = extra
     return obs
 
 

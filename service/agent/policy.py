@@ -35,9 +35,16 @@ FORMAT = "pickbrain.actor/1"
 class Actor(nn.Module):
     """obs (B, obs_dim) -> tanh-squashed Gaussian over (B, act_dim) actions in [-1, 1]."""
 
-    def __init__(self, obs_dim: int = ob.OBS_DIM, act_dim: int = ob.ACT_DIM, hidden: tuple[int, ...] = (256, 256)):
+    def __init__(self, obs_dim: int = ob.OBS_DIM, act_dim: int = ob.ACT_DIM, hidden: tuple[int, ...] = (256, 256),
+                 obs_extension: str | None = None):
+        """`obs_extension`: the per-scene extension beyond the 20-D (`service.agent.extension`); None: the one
+        whose length makes `obs_dim` (actors saved before it was recorded)."""
         super().__init__()
         self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, tuple(hidden)
+        self.obs_extension = obs_extension or ob.extension_of(obs_dim)
+        if ob.obs_dim(self.obs_extension) != obs_dim:
+            raise ValueError(f"obs_extension {self.obs_extension!r} needs {ob.obs_dim(self.obs_extension)} inputs, "
+                             f"not {obs_dim}")
         layers: list[nn.Module] = []
         width = obs_dim
         for h in hidden:
@@ -65,7 +72,8 @@ class Actor(nn.Module):
         return y_t, log_prob.sum(1, keepdim=True), torch.tanh(mean)
 
     def config(self) -> dict:
-        return {"format": FORMAT, "obs_dim": self.obs_dim, "act_dim": self.act_dim, "hidden": list(self.hidden),
+        return {"format": FORMAT, "obs_dim": self.obs_dim, "obs_extension": self.obs_extension,
+                "act_dim": self.act_dim, "hidden": list(self.hidden),
                 "activation": "relu", "squash": "tanh", "log_std": [LOG_STD_MIN, LOG_STD_MAX], "obs_norm": "none",
                 "lambda": ob.LAMBDA, "gamma": ob.GAMMA, "pos_scale": ob.POS_SCALE}
 
@@ -84,9 +92,9 @@ class ActorPolicy:
                         actor.fc_logstd.bias.detach().numpy().astype(np.float64))
 
     @property
-    def fan(self) -> bool:
-        """The actor observes the scene's clearance fan (`service.agent.observation`, EXT_OBS_DIM inputs)."""
-        return self.actor.obs_dim == ob.EXT_OBS_DIM
+    def obs_extension(self) -> str:
+        """The per-scene extension the actor observes beyond the 20-D (`service.agent.extension`)."""
+        return self.actor.obs_extension
 
     def distribution(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(obs_dim,) -> (mean, std) of the pre-tanh Gaussian. Plain NumPy: a 256x256 MLP forward pass costs
@@ -128,7 +136,7 @@ def load_actor(path: str | Path) -> ActorPolicy:
     for key, here in (("lambda", ob.LAMBDA), ("gamma", ob.GAMMA), ("pos_scale", ob.POS_SCALE)):
         if abs(float(meta[key]) - here) > 1e-12:
             raise ValueError(f"{path}: trained with {key}={meta[key]}, this code uses {here}")
-    actor = Actor(int(meta["obs_dim"]), int(meta["act_dim"]), tuple(meta["hidden"]))
+    actor = Actor(int(meta["obs_dim"]), int(meta["act_dim"]), tuple(meta["hidden"]), meta.get("obs_extension"))
     actor.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
     return ActorPolicy(actor, meta)
 

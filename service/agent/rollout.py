@@ -45,7 +45,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from service.agent.observation import GAMMA, LAMBDA, action_to_world, fan_features, observe
+from service.agent.extension import scene_extension
+from service.agent.observation import GAMMA, LAMBDA, action_to_world, observe
 from service.scene.frames import TargetFrame, scene_frame
 from service.scene.models import Failure, PlanResult, Scene
 from service.sim.checker import tool_path_length
@@ -93,16 +94,17 @@ class PolicyRollout:
     """The step loop of the RL planners; `choose` picks each step's action (module docstring)."""
 
     def __init__(self, choose: Chooser, planner: str, max_steps: int = MAX_STEPS, patience: int = PATIENCE,
-                 on_step: Callable[[float, StepDecision], None] | None = None, fan: bool = False):
+                 on_step: Callable[[float, StepDecision], None] | None = None, obs_extension: str = "none"):
         """on_step(seconds, decision), if given, is called after every step of `run` with the step's wall time
-        (decide and execute: what a robot waits for per step; `bench.decision_time` records it). `fan`: the
-        observations carry the scene's clearance fan (for an actor trained with it, `ActorPolicy.fan`)."""
+        (decide and execute: what a robot waits for per step; `bench.decision_time` records it). `obs_extension`:
+        the observations carry the scene's extension (`service.agent.extension`; an actor's
+        `ActorPolicy.obs_extension`); its time is `timing["extension"]`."""
         self.choose = choose
         self.planner = planner
         self.max_steps = int(max_steps)
         self.patience = int(patience)
         self.on_step = on_step
-        self.fan = bool(fan)
+        self.obs_extension = obs_extension
 
     def step(self, ctx: StepContext) -> tuple[StepDecision, Execution]:
         """Decide and virtually execute one step from ctx.q."""
@@ -133,8 +135,10 @@ class PolicyRollout:
         q = np.asarray(scene.start_joints, float)
         joint_path = [q.copy()]
         tool_path = [world.fk(q).as_list()]
-        fan = fan_features(scene, frame) if self.fan else None
-        obs = observe(world, q, False, frame, fan)
+        t_ext = time.monotonic()
+        extra = scene_extension(self.obs_extension, world, frame, deadline)
+        timing["extension"] = time.monotonic() - t_ext
+        obs = observe(world, q, False, frame, extra)
         last: ExecStatus | None = None
         run_of_rejections = 0
         rejected_moves = 0
@@ -175,7 +179,7 @@ class PolicyRollout:
                 if run_of_rejections >= self.patience:
                     failure = Failure.collision if ex.status is ExecStatus.collision else Failure.invalid_ik
                     break
-            obs = observe(world, q, not ex.valid, frame, fan)
+            obs = observe(world, q, not ex.valid, frame, extra)
             slowest = max(slowest, time.monotonic() - t_step)
         return PlanResult(
             scene_id=scene.id, planner=self.planner, success=success, failure=failure,

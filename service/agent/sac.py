@@ -21,9 +21,11 @@ Exploration aids (method decisions §2b; a plain SAC probe had 0% success after 
    q_weight * (alpha log pi - Q) / mean|Q| + bc_weight * |tanh(mean(s)) - a_expert(s)|^2. The scripted
    policy is a function of the observation and the scene's chosen approach, so every stored transition
    (demo or online) carries its action a_expert(s) as a label (DAgger-style: the states the agent itself
-   visits get expert labels too). The actor sees only the observation: where the approach is not implied
-   by it, the labels of one observation differ between scenes and the clone learns their average
-   (docs/agent-v2.md).
+   visits get expert labels too). With the paper's 20-D observation the approach is not implied by what the
+   actor sees, so the labels of one observation differ between scenes and the clone learns their average
+   (docs/agent-v2.md §4); `obs_extension="approach"` appends the scene's chosen approach to the observation
+   (`service.agent.extension`, the same memoised choice the labels use), so that the labels become a function
+   of what the actor sees (§7).
    Optionally (`bc_q_filter`, Nair et al. 2018) the term applies only where the critic rates the expert's
    action above the actor's own. Without the BC term the first few hundred actor updates against a young
    critic undid the warm start (training success 100% -> 0% on a 10-scene probe; the Q-filter did not
@@ -65,7 +67,8 @@ from torch import nn
 
 from service.agent.observation import ACT_DIM, OBS_DIM, obs_dim
 from service.agent.policy import Actor, ActorPolicy, save_actor
-from service.agent.scripted import Approach, choose_approach, scripted_action
+from service.agent.extension import chosen_approach
+from service.agent.scripted import Approach, scripted_action
 
 
 @dataclass
@@ -128,8 +131,9 @@ class Args:
     approach_choice: bool = True
     """the demonstrator chooses each scene's cutting approach (scripted.choose_approach); off: the fixed -x
     approach of T_k (the v1 actor's run, models/actor-v1.pt)"""
-    fan: bool = False
-    """observe the scene's clearance fan too (56-D instead of the paper's 20-D; docs/agent-v2.md §4)"""
+    obs_extension: str = "none"
+    """per-scene observation extension beyond the paper's 20-D (`service.agent.extension`): "none", "fan" (the
+    clearance fan, docs/agent-v2.md §4, §6) or "approach" (the demonstrator's chosen approach, §7)"""
     demo_ratio: float = 0.25
     """share of every update batch drawn from the demo buffer"""
     bc_steps: int = 5000
@@ -237,7 +241,7 @@ def _run_episode(env, policy_fn, expert_fn, options=None) -> tuple[dict, bool, i
 
 
 def _worker(rank: int, conn, scenes_dir: str, seed: int, max_steps: int, approach_choice: bool = True,
-            fan: bool = False) -> None:
+            obs_extension: str = "none") -> None:
     """Environment process: answers ("step", a), ("obs", None), ("demos", spec), ("eval", spec), ("close", None).
 
     Episodes reset automatically: a step that ends one reports it in "episode" and the next episode's
@@ -246,14 +250,14 @@ def _worker(rank: int, conn, scenes_dir: str, seed: int, max_steps: int, approac
     torch.set_num_threads(1)
     from service.agent.env import PickEnv, load_scenes
 
-    env = PickEnv(load_scenes(scenes_dir), seed=seed + 1000 * rank, max_steps=max_steps, fan=fan)
+    env = PickEnv(load_scenes(scenes_dir), seed=seed + 1000 * rank, max_steps=max_steps, obs_extension=obs_extension)
     rng = np.random.default_rng(seed + 1000 * rank + 1)
     approaches: dict[str, Approach] = {}
 
     def approach() -> Approach:
         if env.scene.id not in approaches:
-            approaches[env.scene.id] = (choose_approach(env.world, env.frame, dry_steps=max_steps).approach
-                                        if approach_choice else Approach())
+            # the same (memoised) choice as the "approach" extension's; its dry runs are DRY_STEPS long
+            approaches[env.scene.id] = chosen_approach(env.world, env.frame) if approach_choice else Approach()
         return approaches[env.scene.id]
 
     def expert(o: np.ndarray) -> np.ndarray:
@@ -313,10 +317,11 @@ def _evaluate(spec: dict) -> list[dict]:
     from service.sim.checker import check_plan
     from service.sim.world import PLANNING
 
-    actor = Actor(spec["obs_dim"], ACT_DIM, tuple(spec["hidden"]))
+    actor = Actor(spec["obs_dim"], ACT_DIM, tuple(spec["hidden"]), spec["obs_extension"])
     actor.load_state_dict(spec["state_dict"])
     policy = ActorPolicy(actor)
-    rollout = PolicyRollout(policy_chooser(policy), "original", spec["max_steps"], fan=policy.fan)
+    rollout = PolicyRollout(policy_chooser(policy), "original", spec["max_steps"],
+                            obs_extension=policy.obs_extension)
     out = []
     for tag, path in spec["scenes"]:
         scene = load_scene(path)
@@ -331,13 +336,13 @@ class Workers:
     """The environment processes (spawned: no simulator state or threads are forked)."""
 
     def __init__(self, n: int, scenes_dir: str, seed: int, max_steps: int, approach_choice: bool = True,
-                 fan: bool = False):
+                 obs_extension: str = "none"):
         ctx = mp.get_context("spawn")
         self.conns, self.procs = [], []
         for rank in range(n):
             parent, child = ctx.Pipe()
-            p = ctx.Process(target=_worker, args=(rank, child, scenes_dir, seed, max_steps, approach_choice, fan),
-                            daemon=True)
+            p = ctx.Process(target=_worker, daemon=True,
+                            args=(rank, child, scenes_dir, seed, max_steps, approach_choice, obs_extension))
             p.start()
             child.close()
             self.conns.append(parent)
@@ -410,6 +415,9 @@ class Logger:
 
 def train(args: Args, resume: str | None = None) -> Path:
     """Train; returns the run directory. `resume` is a checkpoint path of this or an earlier run."""
+    if args.obs_extension == "approach" and not args.approach_choice:
+        raise ValueError("obs_extension 'approach' observes the chosen approach: it needs approach_choice")
+    observation_dim = obs_dim(args.obs_extension)
     run_dir = Path("runs/train") / args.run
     run_dir.mkdir(parents=True, exist_ok=True)
     log = Logger(run_dir / "train.log")
@@ -419,8 +427,7 @@ def train(args: Args, resume: str | None = None) -> Path:
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
 
-    observation_dim = obs_dim(args.fan)
-    actor = Actor(observation_dim, ACT_DIM, args.hidden)
+    actor = Actor(observation_dim, ACT_DIM, args.hidden, args.obs_extension)
     qf1, qf2 = SoftQNetwork(args.hidden, observation_dim), SoftQNetwork(args.hidden, observation_dim)
     qf1_target, qf2_target = SoftQNetwork(args.hidden, observation_dim), SoftQNetwork(args.hidden, observation_dim)
     qf1_target.load_state_dict(qf1.state_dict())
@@ -462,7 +469,7 @@ def train(args: Args, resume: str | None = None) -> Path:
     (run_dir / "args.json").write_text(json.dumps(asdict(args), indent=2) + "\n")
 
     workers = Workers(args.num_envs, args.scenes, args.seed + counters["episodes"], args.max_steps,
-                      args.approach_choice, args.fan)
+                      args.approach_choice, args.obs_extension)
     t_start = time.monotonic()
     wall0 = counters["wall_s"]
 
@@ -595,8 +602,8 @@ def train(args: Args, resume: str | None = None) -> Path:
 
         def evaluate() -> dict:
             files = eval_files + val_files
-            spec = {"hidden": list(args.hidden), "obs_dim": observation_dim, "max_steps": args.max_steps,
-                    "budget_s": args.eval_budget_s,
+            spec = {"hidden": list(args.hidden), "obs_dim": observation_dim, "obs_extension": args.obs_extension,
+                    "max_steps": args.max_steps, "budget_s": args.eval_budget_s,
                     "seed": args.seed, "state_dict": {k: v.clone() for k, v in actor.state_dict().items()}}
             workers.send([("eval", spec | {"scenes": files[r::args.num_envs]}) for r in range(args.num_envs)])
             rows = [row for part in workers.recv() for row in part]
@@ -708,14 +715,15 @@ def export(checkpoint: str, out: str = "models/actor.pt") -> tuple[Path, Path]:
     ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
     if "actor" in ck:
         hidden = tuple(ck["args"]["hidden"])
-        actor = Actor(obs_dim(ck["args"].get("fan", False)), ACT_DIM, hidden)
+        extension = ck["args"].get("obs_extension") or ("fan" if ck["args"].get("fan") else "none")
+        actor = Actor(obs_dim(extension), ACT_DIM, hidden, extension)
         actor.load_state_dict(ck["actor"])
         c = ck["counters"]
         extra = {"episodes": c["episodes"], "env_steps": c["global_step"], "seed": ck["args"]["seed"],
                  "run": ck["args"]["run"], "checkpoint": str(checkpoint)}
     else:
         meta = json.loads(Path(checkpoint).with_suffix(".json").read_text())
-        actor = Actor(int(meta["obs_dim"]), int(meta["act_dim"]), tuple(meta["hidden"]))
+        actor = Actor(int(meta["obs_dim"]), int(meta["act_dim"]), tuple(meta["hidden"]), meta.get("obs_extension"))
         actor.load_state_dict(ck)
         extra = {k: v for k, v in meta.items() if k not in actor.config()}
     return save_actor(actor, out, extra)

@@ -55,7 +55,7 @@ import argparse
 import math
 import time
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -63,7 +63,7 @@ from service.agent.observation import (ACT_DIM, COLLISION, GAMMA, LAMBDA, OBS_DI
                                        canonical_quat, tool_pos_local)
 from service.scene.frames import TargetFrame, scene_frame
 from service.baselines.ompl_planners import cutting_quaternion, hand_proxy
-from service.scene.geometry import quat_angle, slerp, z_axis
+from service.scene.geometry import quat_angle, quat_multiply, quat_to_matrix, slerp, z_axis
 
 PRE_CUT = 0.08
 """Distance (m) of the pre-cut point from k, back along the approach."""
@@ -199,6 +199,9 @@ class Choice:
     """Candidates run virtually (cheapest first, until one reached the cutting pose)."""
     cost: float
     time_s: float
+    truncated: bool = False
+    """The deadline passed before the choice was complete: `approach` is the best found by then (or the fixed
+    approach), not what an unhurried choice would pick."""
 
     @property
     def fallback(self) -> bool:
@@ -242,21 +245,37 @@ def _rounds(candidates: list[tuple]) -> list[tuple]:
     return [c for _, c in sorted(ranked, key=lambda rc: (rc[0], rc[1][0]))]
 
 
-def _dry_run(world, frame, approach: Approach, max_steps: int) -> float:
+def _dry_run(world, frame, approach: Approach, max_steps: int, budget_s: float = math.inf) -> float:
     """Run the step rule with `approach` virtually in `world` (what the policy will do, move by move) ->
     the tool's final distance from k, 0 when it ended in the cutting pose."""
     from service.agent.rollout import PolicyRollout, StepDecision
 
     rollout = PolicyRollout(lambda ctx: StepDecision(scripted_action(ctx.obs, approach)), "dry-run", max_steps)
-    plan = rollout.run(world.scene, world, budget_s=math.inf, frame=frame)
+    plan = rollout.run(world.scene, world, budget_s=budget_s, frame=frame)
     return 0.0 if plan.success else float(np.linalg.norm(np.asarray(plan.tool_path[-1][:3]) - world.scene.k))
 
 
+@lru_cache(maxsize=8)
+def _candidates(thetas: tuple[float, ...], tilts: tuple[float, ...]) -> tuple[list[tuple[float, float, float]],
+                                                                             np.ndarray]:
+    """The candidate cutting poses' (theta, tilt, psi) and their orientations in T_k ((N, 4)), theta-major: they
+    do not depend on the scene, which only turns them into the world by T_k's rotation."""
+    params = [(theta, tilt, 2 * math.pi * i / N_ROLLS) for theta in thetas for tilt in tilts for i in range(N_ROLLS)]
+    return params, np.array([cutting_quaternion(_LOCAL, theta, psi, tilt) for theta, tilt, psi in params])
+
+
 def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilts=TILTS,
-                    pre_cut: float = PRE_CUT, max_dry_runs: int = MAX_DRY_RUNS, dry_steps: int = DRY_STEPS
-                    ) -> Choice:
-    """The approach of `world`'s scene (module docstring, part 1). Deterministic: no randomness is drawn."""
+                    pre_cut: float = PRE_CUT, max_dry_runs: int = MAX_DRY_RUNS, dry_steps: int = DRY_STEPS,
+                    deadline: float | None = None) -> Choice:
+    """The approach of `world`'s scene (module docstring, part 1). Deterministic: no randomness is drawn.
+
+    `deadline` (a `time.monotonic()` value): where it passes, the choice stops with what it has
+    (`Choice.truncated`), so that a plan's budget holds on a slow or loaded machine."""
     t0 = time.perf_counter()
+
+    def late() -> bool:
+        return deadline is not None and time.monotonic() >= deadline
+
     scene = world.scene
     frame = frame or scene_frame(scene)
     k = np.asarray(scene.k, float)
@@ -264,30 +283,30 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
     proxy = hand_proxy(world)
     obstacles = frozenset(world.obstacle_bodies)
     poses, clear = 0, []
+    params, local = _candidates(tuple(thetas), tuple(tilts))
+    quats = quat_multiply(frame.quaternion, local)
+    backs = -quat_to_matrix(quats)[:, :, 2]
     try:
-        for theta in thetas:
-            for tilt in tilts:
-                for i in range(N_ROLLS):
-                    psi = 2 * math.pi * i / N_ROLLS
-                    quat = cutting_quaternion(frame, theta, psi, tilt)
-                    back = -z_axis(quat)
-                    poses += 1
-                    penalty = 0.0
-                    for s in (*STRAIGHT_IN, pre_cut):
-                        near = proxy.penetration(k + s * back, quat, obstacles, CLEAR_MARGIN)
-                        # the cheap wide query first: only a pose with something near needs the exact test
-                        if near > 0.0 and proxy.penetration(k + s * back, quat, obstacles, world.margin) > 0.0:
-                            break
-                        penalty += near
-                    else:
-                        cost = THETA_COST * (abs(theta) + abs(tilt)) + CLEAR_COST * penalty
-                        clear.append((cost, Approach(theta, tilt, psi, pre_cut), quat, back))
+        for (theta, tilt, psi), quat, back in zip(params, quats, backs):
+            if late():
+                break
+            poses += 1
+            penalty = 0.0
+            for s in (*STRAIGHT_IN, pre_cut):
+                near = proxy.penetration(k + s * back, quat, obstacles, CLEAR_MARGIN)
+                # the cheap wide query first: only a pose with something near needs the exact test
+                if near > 0.0 and proxy.penetration(k + s * back, quat, obstacles, world.margin) > 0.0:
+                    break
+                penalty += near
+            else:
+                cost = THETA_COST * (abs(theta) + abs(tilt)) + CLEAR_COST * penalty
+                clear.append((cost, Approach(theta, tilt, psi, pre_cut), quat, back))
         # IK in rounds over the approach angles (each angle's cheapest pose, then its second, ...): a blocked
         # arm rules out an angle's every roll at once, so trying one angle's rolls first would waste the budget
         order = _rounds(clear)
         reachable, ik_tried = [], 0
         for cost, approach, quat, back in order[:MAX_IK]:
-            if len(reachable) >= MAX_REACHABLE:
+            if len(reachable) >= MAX_REACHABLE or late():
                 break
             ik_tried += 1
             for seed in (start, rest):
@@ -306,15 +325,19 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
     scored.append((math.nan, Approach(pre_cut=pre_cut)))
     best, dry_runs = None, 0
     for cost, approach in scored[:max_dry_runs]:
+        if late():
+            break
         dry_runs += 1
-        d = _dry_run(world, frame, approach, dry_steps)
+        d = _dry_run(world, frame, approach, dry_steps,
+                     math.inf if deadline is None else max(0.0, deadline - time.monotonic()))
         if best is None or d < best[0]:
             best = (d, cost, approach)
         if d <= world.goal.delta:
             break
-    _, cost, approach = best
+    truncated = late()
+    _, cost, approach = best if best is not None else (math.inf, math.nan, scored[-1][1])
     return Choice(approach, poses, len(clear), ik_tried, len(reachable), dry_runs, float(cost),
-                  time.perf_counter() - t0)
+                  time.perf_counter() - t0, truncated)
 
 
 # -- as a planner's chooser, and the sanity check -------------------------------------------------------------

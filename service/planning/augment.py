@@ -166,7 +166,8 @@ class AugmentPlanner:
         deadline = t0 + float(budget_s)
         chooser, retrieved = self.chooser(scene, context)
         mode = self._mode(retrieved)
-        rollout = PolicyRollout(chooser, self.name, self.max_steps, self.patience, fan=context.policy().fan)
+        rollout = PolicyRollout(chooser, self.name, self.max_steps, self.patience,
+                                obs_extension=context.policy().obs_extension)
         world = context.world(scene)
         result = rollout.run(scene, world, max(0.0, deadline - time.monotonic()), seed)
         if result.success and self.smooth:

@@ -23,7 +23,11 @@ The stage parameters were chosen on the v2 `experience` split (a tuning split: n
 cross-validation: scenes experience-0000..0049 planned with a base of only the other half's experiences
 (`models/experiences.json` filtered by `source_scene_id`), and the other way round, so that no scene met its own
 experience; README "auto" has the variants measured. The sampler's algorithm was then decided on the old split's
-`experience` scenes as well (`SAMPLER`), whose narrow passages the v2 ones do not match.
+`experience` scenes as well (`SAMPLER`), whose narrow passages the v2 ones do not match. All of that was measured
+with the 20-D actor (`models/actor-v2-20d.pt`). With the shipped actor, which also observes its scene's chosen
+approach (the choice, ~0.3 s, is part of the augment stage), the same parameters were checked on v2 `experience`
+with `bench.planners --leave-one-out` (each scene without its own experience in the base): the augment stage solved
+36 of 100 (the augment planner alone 42, with its 100 steps), `auto` 98 %, median 0.65 s.
 """
 from __future__ import annotations
 

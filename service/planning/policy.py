@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.agent.observation import fan_features, observe
+from service.agent.observation import EXTENSIONS, observe
 from service.agent.rollout import MAX_STEPS, PATIENCE, Chooser, PolicyRollout, policy_chooser
-from service.scene.frames import scene_frame
 from service.scene.models import PlanResult, Scene
 
 
@@ -28,12 +27,15 @@ class OriginalPlanner:
 
     def plan(self, scene: Scene, *, budget_s: float = 2.0, seed: int = 0, context) -> PlanResult:
         choose, _ = self.chooser(scene, context)
-        rollout = PolicyRollout(choose, self.name, self.max_steps, self.patience, fan=context.policy().fan)
+        rollout = PolicyRollout(choose, self.name, self.max_steps, self.patience,
+                                obs_extension=context.policy().obs_extension)
         return rollout.run(scene, context.world(scene), budget_s, seed)
 
     def warm_up(self, scene: Scene, context) -> None:
         """Pay the per-process costs (robot loading, first forward pass) before the first timed plan."""
         world = context.world(scene)
         policy = context.policy()
-        fan = fan_features(scene, scene_frame(scene)) if policy.fan else None
-        policy.act(observe(world, np.asarray(scene.start_joints, float), False, fan=fan))
+        # zeros for the extension: the first forward pass is what is warmed, and the warm-up scene's approach
+        # choice would only cost time here
+        extra = np.zeros(EXTENSIONS[policy.obs_extension], np.float32) if policy.obs_extension != "none" else None
+        policy.act(observe(world, np.asarray(scene.start_joints, float), False, extra=extra))

@@ -1,0 +1,70 @@
+"""Per-scene observation extensions of the original agent (`service.agent.observation.EXTENSIONS`), computed
+once per scene and appended to the 20-D observation by the training environment, the planners and `/v1/step`
+alike, so that what an actor sees is the same everywhere.
+
+- "none": the paper's 20-D observation.
+- "fan": the clearance fan around k (`observation.fan_features`; it depends on the scene only).
+- "approach": the cutting approach the demonstrator chooses for the scene (`scripted.choose_approach`: clearance,
+  reachability and dry runs of its step rule in the planning World, from what the scene says at run time), as
+  `observation.approach_features`. The actor is then told which way to go in, and left to learn how.
+
+`chosen_approach` is memoised per scene content and World margin (choose_approach is deterministic, and costs
+~0.3 s a scene): a training worker meets each scene many times, a robot calling `/v1/step` once per move. The
+benchmark harness calls `forget_choices` before every plan, so that each plan pays for its own choice.
+"""
+from __future__ import annotations
+
+import hashlib
+import threading
+
+import numpy as np
+
+from service.agent.observation import EXTENSIONS, approach_features, fan_features
+from service.agent.scripted import Approach, choose_approach
+from service.lru import LRU
+from service.scene.frames import TargetFrame
+
+CHOICE_CACHE = 4096
+"""Scenes whose chosen approach a process keeps (a few hundred bytes each)."""
+
+_choices: LRU[tuple[str, float], Approach] = LRU(CHOICE_CACHE)
+_choices_lock = threading.Lock()
+
+
+def _scene_key(world) -> tuple[str, float]:
+    content = world.scene.model_dump_json().encode()
+    return hashlib.sha256(content).hexdigest(), float(world.margin)
+
+
+def chosen_approach(world, frame: TargetFrame | None = None, deadline: float | None = None) -> Approach:
+    """`choose_approach(world, frame, deadline=deadline).approach`, computed once per scene content and margin in
+    this process; a choice the deadline cut short is returned but not kept."""
+    key = _scene_key(world)
+    with _choices_lock:
+        hit = _choices.get(key)
+    if hit is None:
+        choice = choose_approach(world, frame, deadline=deadline)
+        hit = choice.approach
+        if not choice.truncated:
+            with _choices_lock:
+                _choices.put(key, hit)
+    return hit
+
+
+def forget_choices() -> None:
+    """Empty this process's memo of chosen approaches."""
+    with _choices_lock:
+        _choices.clear()
+
+
+def scene_extension(kind: str, world, frame: TargetFrame, deadline: float | None = None) -> np.ndarray | None:
+    """The scene's extension of kind `kind` as observed ((EXTENSIONS[kind],) float32), None for "none";
+    `deadline` (time.monotonic()) bounds the approach choice (`chosen_approach`)."""
+    if kind not in EXTENSIONS:
+        raise ValueError(f"unknown observation extension {kind!r}; known: {sorted(EXTENSIONS)}")
+    if kind == "none":
+        return None
+    if kind == "fan":
+        return fan_features(world.scene, frame)
+    approach = chosen_approach(world, frame, deadline)
+    return approach_features(approach.direction, approach.rolls[0])

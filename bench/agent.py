@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
 
     policy = load_actor(args.model)
     rng = np.random.default_rng(0)
-    obs_batch = rng.uniform(-1, 1, (args.calls, 20)).astype(np.float32)
+    obs_batch = rng.uniform(-1, 1, (args.calls, policy.actor.obs_dim)).astype(np.float32)
     for o in obs_batch[:100]:
         policy.act(o)
     t_np = []
@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"actor per step, torch forward (for comparison):                 {_stats(t_torch)}")
 
     scenes = load_scenes(args.scenes)[: args.episodes]
-    env = PickEnv(scenes, seed=0)
+    env = PickEnv(scenes, seed=0, obs_extension=policy.obs_extension)  # its approach choice is made in reset
     t_step, stats, n = [], WorldStats(), 0
     for i in range(len(scenes)):
         obs, _ = env.reset(options={"scene": i})

@@ -152,11 +152,13 @@ def _own_service(args):
     if not model.exists():
         import torch
 
+        from service.agent.observation import obs_dim
         from service.agent.policy import Actor, save_actor
 
         torch.manual_seed(0)
         model = tmp / "actor.pt"
-        save_actor(Actor(), model, extra={"note": "untrained, for bench.load"})
+        save_actor(Actor(obs_dim("approach"), obs_extension="approach"), model,
+                   extra={"note": "untrained, for bench.load"})
         note = "untrained actor (models/actor.pt missing)"
     env = {"DATABASE_URL": f"sqlite:///{tmp / 'load.db'}", "PICKBRAIN_MODEL_PATH": str(model),
            "PICKBRAIN_SEED_EXPERIENCES": str(tmp / "none.json"), "PICKBRAIN_API_KEYS": ""}

@@ -105,4 +105,3 @@ class AutoPlanner:
                                      "reconstruction": first.details.get("reconstruction")}
         result.timing.update(augment_stage=t1 - t0, sampler_stage=t2 - t1)
         return result
-

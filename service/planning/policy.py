@@ -35,7 +35,7 @@ class OriginalPlanner:
         """Pay the per-process costs (robot loading, first forward pass) before the first timed plan."""
         world = context.world(scene)
         policy = context.policy()
-        # zeros for the extension: the first forward pass is what is warmed, and the warm-up scene's approach
-        # choice would only cost time here
-        extra = np.zeros(EXTENSIONS[policy.obs_extension], np.float32) if policy.obs_extension != "none" else None
+        # zeros for the extension (none: zero of them): the first forward pass is what is warmed, and the warm-up
+        # scene's approach choice would only cost time here
+        extra = np.zeros(EXTENSIONS[policy.obs_extension], np.float32)
         policy.act(observe(world, np.asarray(scene.start_joints, float), False, extra=extra))

@@ -57,16 +57,72 @@ def test_auto_ends_with_the_augment_stage_when_the_agent_succeeds(open_scene, ac
 
 
 def test_auto_falls_back_to_the_sampler_within_the_same_budget(open_scene, actor_path):
-    """An untrained actor with no experience does not get there (test_fusion); the sampler does, from start."""
+    """An untrained actor with no experience does not get there (test_fusion); without the demonstration stage
+    the sampler does, from start and from where the agent got."""
     budget = 3.0
-    result = run_plan(AutoPlanner(), open_scene, budget_s=budget, seed=3, context=_context(actor_path, []))
+    result = run_plan(AutoPlanner(demonstration=False), open_scene, budget_s=budget, seed=3,
+                      context=_context(actor_path, []))
     assert result.success and result.details["stage"] == "sampler", result.details
-    assert result.details["augment"]["failure"] is not None
+    assert result.details["choice"]["reached"] and result.details["augment"]["failure"] is not None
+    assert result.details["goal_sampling"]["known"] >= 1  # the choice's cutting configurations start the goal set
     assert result.joint_path[0] == pytest.approx(list(open_scene.start_joints))
     # The agent's executed moves are start states of the search: the plan keeps the part it used.
     start_path = result.details["start_path"]
     assert start_path["configurations"] >= 1 and 1 <= start_path["used"] <= start_path["configurations"]
     assert result.details["shortcut"]["path_length_m"] <= result.details["shortcut"]["raw_path_length_m"]
     assert check_plan(open_scene, result.joint_path).success
-    assert result.timing["augment_stage"] <= AUGMENT_SHARE * budget + 0.1
+    stages = result.timing["choice_stage"] + result.timing["augment_stage"]
+    assert stages <= AUGMENT_SHARE * budget + 0.1 and result.timing["demonstration_stage"] == 0.0
     assert result.planning_time_s <= budget + 0.05
+
+
+def test_auto_takes_the_demonstrators_dry_run_when_the_agent_fails(open_scene, tmp_path):
+    """An untrained actor that observes the chosen approach fails; the choice its first step made ran the
+    demonstrator's step rule to the cutting pose, and that dry run is the plan, judged like any other."""
+    import torch
+
+    from service.agent.extension import chosen, forget_choices
+    from service.agent.observation import obs_dim
+    from service.agent.policy import Actor, save_actor
+
+    torch.manual_seed(0)
+    actor = tmp_path / "approach-actor.pt"
+    save_actor(Actor(obs_dim=obs_dim("approach"), obs_extension="approach"), actor)
+    context = _context(str(actor), [])
+    forget_choices()
+    result = run_plan(AutoPlanner(augment_steps=2), open_scene, budget_s=30.0, seed=3, context=context)
+    assert result.success and result.details["stage"] == "demonstration", result.details
+    assert result.details["choice"] == {"reached": True, "dry_runs": 1, "truncated": False}
+    assert result.details["augment"]["steps"] == 2
+    choice = chosen(context.world(open_scene))  # the memoised choice
+    assert choice.reached and len(result.joint_path) <= len(choice.dry_path)
+    assert result.path_length_m <= result.details["smoothing"]["raw_path_length_m"] + 1e-12
+    assert result.timing["sampler_stage"] == 0.0 and result.timing["demonstration_stage"] < 1.0
+    assert check_plan(open_scene, result.joint_path).success
+    without = run_plan(AutoPlanner(augment_steps=2, demonstration=False), open_scene, budget_s=30.0, seed=3,
+                       context=context)
+    assert without.details["stage"] == "sampler"
+
+
+def test_auto_skips_the_agent_where_the_demonstrators_dry_run_did_not_reach(tmp_path):
+    """v2 experience-0096 (a tuning scene): no candidate approach is reachable, so the fixed approach is taken
+    without a dry run, nothing reached the cutting pose, the agent (which imitates that step rule) is not run and
+    the sampler gets the time, from the start."""
+    import torch
+
+    from service.agent.extension import forget_choices
+    from service.agent.observation import obs_dim
+    from service.agent.policy import Actor, save_actor
+    from service.scene.models import load_scene
+
+    scene = load_scene("data/scenes-v2/experience/experience-0096.json")
+    torch.manual_seed(0)
+    actor = tmp_path / "approach-actor.pt"
+    save_actor(Actor(obs_dim=obs_dim("approach"), obs_extension="approach"), actor)
+    forget_choices()
+    result = run_plan(AutoPlanner(), scene, budget_s=30.0, seed=0, context=_context(str(actor), []))
+    assert result.details["choice"] == {"reached": False, "dry_runs": 0, "truncated": False}
+    assert "skipped" in result.details["augment"] and result.timing["augment_stage"] == 0.0
+    assert result.success and result.details["stage"] == "sampler", result.details
+    assert "start_path" not in result.details
+    assert check_plan(scene, result.joint_path).success

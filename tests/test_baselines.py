@@ -120,6 +120,25 @@ def test_goal_samples_are_cutting_configurations(wall_scene):
             assert w.spec.within_limits(q) and w.is_cutting_pose(q) and not w.in_contact_exact(q)
 
 
+def test_known_cutting_configurations_start_the_goal_set_where_they_pass_its_tests(wall_scene):
+    """A configuration known beforehand (the approach choice's) is kept first; one outside the goal region or in
+    collision is not, whoever supplied it."""
+    import time
+
+    with PLANNING.build(wall_scene) as w:
+        t = time.perf_counter()
+        valid = lambda q: not w.in_collision(q)  # noqa: E731
+        found = sample_cutting_goals(w, np.random.default_rng(0), t + 5.0, t + 5.0, OmplOptions(max_goals=2),
+                                     valid).goals
+        start = np.asarray(wall_scene.start_joints, float)
+        assert not w.is_cutting_pose(start)
+        gs = sample_cutting_goals(w, np.random.default_rng(1), t + 5.0, t + 5.0, OmplOptions(max_goals=2), valid,
+                                  known=[found[1], start])
+        assert gs.known == 1 and np.array_equal(gs.goals[0], found[1]) and len(gs.goals) == 2
+        for q in gs.goals:
+            assert w.is_cutting_pose(q) and valid(q)
+
+
 def test_goal_samples_cover_the_checkers_region_not_only_its_centre(empty_scene):
     """After the grid at the region's centre, goals are drawn from the whole tolerance region: tools off k and
     approaches tilted toward v_b1, every one inside the region the checker accepts (and a stricter one when the

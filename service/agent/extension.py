@@ -8,9 +8,10 @@ alike, so that what an actor sees is the same everywhere.
   reachability and dry runs of its step rule in the planning World, from what the scene says at run time), as
   `observation.approach_features`. The actor is then told which way to go in, and left to learn how.
 
-`chosen_approach` is memoised per scene content and World margin (choose_approach is deterministic, and costs
-~0.3 s a scene): a training worker meets each scene many times, a robot calling `/v1/step` once per move. The
-benchmark harness calls `forget_choices` before every plan, so that each plan pays for its own choice.
+`chosen` (the whole `scripted.Choice`, its dry run included) and `chosen_approach` are memoised per scene content
+and World margin (choose_approach is deterministic, and costs ~0.3 s a scene): a training worker meets each scene
+many times, a robot calling `/v1/step` once per move, and `auto` reads the dry run of the choice its augment stage
+made. The benchmark harness calls `forget_choices` before every plan, so that each plan pays for its own choice.
 """
 from __future__ import annotations
 
@@ -20,14 +21,14 @@ import threading
 import numpy as np
 
 from service.agent.observation import EXTENSIONS, approach_features, fan_features
-from service.agent.scripted import Approach, choose_approach
+from service.agent.scripted import Approach, Choice, choose_approach
 from service.lru import LRU
 from service.scene.frames import TargetFrame
 
 CHOICE_CACHE = 4096
-"""Scenes whose chosen approach a process keeps (a few hundred bytes each)."""
+"""Scenes whose choice a process keeps (a few kB each, the dry run's path included)."""
 
-_choices: LRU[tuple[str, float], Approach] = LRU(CHOICE_CACHE)
+_choices: LRU[tuple[str, float], Choice] = LRU(CHOICE_CACHE)
 _choices_lock = threading.Lock()
 
 
@@ -36,19 +37,23 @@ def _scene_key(world) -> tuple[str, float]:
     return hashlib.sha256(content).hexdigest(), float(world.margin)
 
 
-def chosen_approach(world, frame: TargetFrame | None = None, deadline: float | None = None) -> Approach:
-    """`choose_approach(world, frame, deadline=deadline).approach`, computed once per scene content and margin in
-    this process; a choice the deadline cut short is returned but not kept."""
+def chosen(world, frame: TargetFrame | None = None, deadline: float | None = None) -> Choice:
+    """`choose_approach(world, frame, deadline=deadline)`, computed once per scene content and margin in this
+    process; a choice the deadline cut short is returned but not kept."""
     key = _scene_key(world)
     with _choices_lock:
         hit = _choices.get(key)
     if hit is None:
-        choice = choose_approach(world, frame, deadline=deadline)
-        hit = choice.approach
-        if not choice.truncated:
+        hit = choose_approach(world, frame, deadline=deadline)
+        if not hit.truncated:
             with _choices_lock:
                 _choices.put(key, hit)
     return hit
+
+
+def chosen_approach(world, frame: TargetFrame | None = None, deadline: float | None = None) -> Approach:
+    """The approach of `chosen(world, frame, deadline)`."""
+    return chosen(world, frame, deadline).approach
 
 
 def forget_choices() -> None:

@@ -21,6 +21,9 @@ Two parts:
    - dry runs: the cheapest reachable candidates (then the fixed approach) are run virtually with the step
      rule of part 2 in the planning world, move by move as the policy will run (`World.execute`), up to
      MAX_DRY_RUNS of them; the first that ends in the cutting pose wins, else the one that ended nearest to k.
+     With no candidate reachable the fixed approach is taken without a dry run. The winning dry run's moves
+     are kept (`Choice.dry_path`, `Choice.reached`): where they reached the cutting pose they are a plan
+     (`auto` uses it).
      This is virtual execution in the scene the planner is given, as fusion's rejection sampling does, so
      it is run-time information; the generator's stored witness is never read.
 2. `scripted_action(obs, approach)`: the step rule, a function of the 20-D observation and the chosen
@@ -54,7 +57,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
 
 import numpy as np
@@ -64,6 +67,7 @@ from service.agent.observation import (ACT_DIM, COLLISION, GAMMA, LAMBDA, OBS_DI
 from service.scene.frames import TargetFrame, scene_frame
 from service.baselines.ompl_planners import cutting_quaternion, hand_proxy
 from service.scene.geometry import quat_angle, quat_multiply, quat_to_matrix, slerp, z_axis
+from service.scene.models import PlanResult
 
 PRE_CUT = 0.08
 """Distance (m) of the pre-cut point from k, back along the approach."""
@@ -200,8 +204,17 @@ class Choice:
     cost: float
     time_s: float
     truncated: bool = False
-    """The deadline passed before the choice was complete: `approach` is the best found by then (or the fixed
-    approach), not what an unhurried choice would pick."""
+    """The deadline passed before the choice was complete: `approach` is the best found by then (the nearest dry
+    run, else the cheapest reachable candidate, else the fixed approach), not what an unhurried choice would
+    pick."""
+    dry_path: np.ndarray | None = field(default=None, compare=False)
+    """(m, dof) joint path of the chosen approach's dry run: the step rule's executed moves from start_joints,
+    each checked as a plan's moves are (None: no dry run was made)."""
+    reached: bool = False
+    """That dry run ended in the cutting pose: `dry_path` is a plan of the demonstrator."""
+    cutting_configurations: tuple[np.ndarray, ...] = field(default=(), compare=False)
+    """(dof,) configurations of the reachable candidates' cutting poses: valid, in the goal region, with a free
+    straight-in segment from their pre-cut configuration (`auto`'s sampler starts its goal set with them)."""
 
     @property
     def fallback(self) -> bool:
@@ -245,14 +258,15 @@ def _rounds(candidates: list[tuple]) -> list[tuple]:
     return [c for _, c in sorted(ranked, key=lambda rc: (rc[0], rc[1][0]))]
 
 
-def _dry_run(world, frame, approach: Approach, max_steps: int, budget_s: float = math.inf) -> float:
+def _dry_run(world, frame, approach: Approach, max_steps: int, budget_s: float = math.inf) -> tuple[float, PlanResult]:
     """Run the step rule with `approach` virtually in `world` (what the policy will do, move by move) ->
-    the tool's final distance from k, 0 when it ended in the cutting pose."""
+    (the tool's final distance from k, 0 when it ended in the cutting pose; the rollout's plan)."""
     from service.agent.rollout import PolicyRollout, StepDecision
 
     rollout = PolicyRollout(lambda ctx: StepDecision(scripted_action(ctx.obs, approach)), "dry-run", max_steps)
     plan = rollout.run(world.scene, world, budget_s=budget_s, frame=frame)
-    return 0.0 if plan.success else float(np.linalg.norm(np.asarray(plan.tool_path[-1][:3]) - world.scene.k))
+    d = 0.0 if plan.success else float(np.linalg.norm(np.asarray(plan.tool_path[-1][:3]) - world.scene.k))
+    return d, plan
 
 
 @lru_cache(maxsize=8)
@@ -304,7 +318,7 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
         # IK in rounds over the approach angles (each angle's cheapest pose, then its second, ...): a blocked
         # arm rules out an angle's every roll at once, so trying one angle's rolls first would waste the budget
         order = _rounds(clear)
-        reachable, ik_tried = [], 0
+        reachable, cuts, ik_tried = [], [], 0
         for cost, approach, quat, back in order[:MAX_IK]:
             if len(reachable) >= MAX_REACHABLE or late():
                 break
@@ -317,6 +331,7 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
                 if (cut.success and world.is_cutting_pose(cut.q) and not world.in_collision(cut.q)
                         and world.motion_free(pre.q, cut.q)):
                     reachable.append((cost + JOINT_COST * float(np.linalg.norm(pre.q - start)), approach))
+                    cuts.append(cut.q)
                     break
         scored = sorted(((cost + CLEAR_COST * _transit_penetration(world, frame, a, proxy, obstacles), a)
                          for cost, a in reachable), key=lambda c: c[0])
@@ -324,20 +339,28 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
         proxy.park()
     scored.append((math.nan, Approach(pre_cut=pre_cut)))
     best, dry_runs = None, 0
-    for cost, approach in scored[:max_dry_runs]:
+    # With nothing reachable the fixed approach is taken untried: it is one of the candidates (theta 0, no tilt),
+    # and its dry run reached the cutting pose on none of the 26 scenes without a reachable candidate among the
+    # first 100 of v2 `experience` and of v2 `train` (tuning splits), at a median 0.24 s of 0.71 s (this 2-core
+    # machine, December 18 night)
+    for cost, approach in scored[:max_dry_runs] if len(scored) > 1 else ():
         if late():
             break
         dry_runs += 1
-        d = _dry_run(world, frame, approach, dry_steps,
-                     math.inf if deadline is None else max(0.0, deadline - time.monotonic()))
+        d, plan = _dry_run(world, frame, approach, dry_steps,
+                           math.inf if deadline is None else max(0.0, deadline - time.monotonic()))
         if best is None or d < best[0]:
-            best = (d, cost, approach)
+            best = (d, cost, approach, plan)
         if d <= world.goal.delta:
             break
     truncated = late()
-    _, cost, approach = best if best is not None else (math.inf, math.nan, scored[-1][1])
+    # no dry run made (nothing reachable, or a deadline before the first): the cheapest candidate, which the
+    # first dry run would have tried
+    _, cost, approach, plan = best if best is not None else (math.inf, *scored[0], None)
     return Choice(approach, poses, len(clear), ik_tried, len(reachable), dry_runs, float(cost),
-                  time.perf_counter() - t0, truncated)
+                  time.perf_counter() - t0, truncated,
+                  None if plan is None else np.asarray(plan.joint_path, float), bool(plan and plan.success),
+                  tuple(cuts))
 
 
 # -- as a planner's chooser, and the sanity check -------------------------------------------------------------

@@ -360,6 +360,8 @@ class GoalSampling:
     rejected_posture: int
     duplicates: int
     time_s: float
+    known: int = 0
+    """Configurations known beforehand (`sample_cutting_goals(known=)`) that were kept."""
 
 
 _THETA_GRID = tuple(sorted({math.radians(d) for d in range(-150, 181, 30)}, key=lambda t: (abs(t), t)))
@@ -377,7 +379,8 @@ LOCAL_OFFSET_SIGMA = 0.004
 
 
 def sample_cutting_goals(world: World, rng: np.random.Generator, soft_deadline: float, hard_deadline: float,
-                         opts: OmplOptions, valid, hints: Sequence[CuttingPose] = ()) -> GoalSampling:
+                         opts: OmplOptions, valid, hints: Sequence[CuttingPose] = (),
+                         known: Sequence[np.ndarray] = ()) -> GoalSampling:
     """Valid cutting configurations of `world.scene` until `opts.max_goals` are found, `soft_deadline`
     passes with at least one found, or `hard_deadline` passes (perf_counter times).
 
@@ -388,7 +391,8 @@ def sample_cutting_goals(world: World, rng: np.random.Generator, soft_deadline: 
     before IK; otherwise IK is tried from the start configuration, the rest pose and a random configuration
     (after the grid, a goal found earlier replaces the rest pose half of the time), and the first solution
     that is in the goal region (`World.is_cutting_pose`), valid and not within `opts.goal_min_separation` of a
-    kept one is kept. `hints` (e.g. `experience_cutting_poses`) are tried before the grid."""
+    kept one is kept. `hints` (e.g. `experience_cutting_poses`) are tried before the grid. `known` configurations
+    (e.g. those `auto`'s approach choice solved) are kept first, each where it passes the same tests."""
     scene = world.scene
     frame = scene_frame(scene)
     spec = world.spec
@@ -402,6 +406,11 @@ def sample_cutting_goals(world: World, rng: np.random.Generator, soft_deadline: 
     stats = dict(poses=0, hand_rejected=0, attempts=0, ik_failures=0, rejected_collision=0,
                  rejected_posture=0, duplicates=0)
     t0 = time.perf_counter()
+    for q in map(np.asarray, known):
+        if (len(goals) < opts.max_goals and world.is_cutting_pose(q) and valid(q)
+                and all(np.linalg.norm(q - g) >= opts.goal_min_separation for g in goals)):
+            goals.append(q)
+    n_known = len(goals)
     try:
         while True:
             now = time.perf_counter()
@@ -448,7 +457,7 @@ def sample_cutting_goals(world: World, rng: np.random.Generator, soft_deadline: 
                 break  # one configuration per pose; move on to another pose
     finally:
         proxy.park()
-    return GoalSampling(goals=goals, time_s=time.perf_counter() - t0, **stats)
+    return GoalSampling(goals=goals, time_s=time.perf_counter() - t0, known=n_known, **stats)
 
 
 def _joint_length(path: np.ndarray) -> float:
@@ -504,22 +513,26 @@ class OmplPlanner:
         return self.algorithm != "rrtconnect"
 
     def plan(self, scene: Scene, *, budget_s: float = DEFAULT_BUDGET_S, seed: int = 0, context,
-             start_path: Sequence[Sequence[float]] | None = None) -> PlanResult:
+             start_path: Sequence[Sequence[float]] | None = None,
+             goals: Sequence[Sequence[float]] = ()) -> PlanResult:
         """Plan in `context.world(scene)` (its collision margin and goal region; see the module docstring); with
         `experience_goals`, the result names the experience that guided the goal set.
 
         `start_path` (m, dof): a valid path from start_joints that did not reach the goal (e.g. the augment agent's
         executed moves). Its configurations are start states too: the search may go on from any of them, and a
         solution rooted at one is returned behind the part of `start_path` that leads there
-        (`details["start_path"]`)."""
-        result = self._plan(scene, budget_s, seed, context, start_path)
+        (`details["start_path"]`).
+
+        `goals` (k, dof): cutting configurations known beforehand (e.g. `auto`'s approach choice), the first of
+        the goal set where they pass its tests (`details["goal_sampling"]["known"]`)."""
+        result = self._plan(scene, budget_s, seed, context, start_path, goals)
         if self.options.experience_goals:
             retrieved = context.retrieve(scene)  # retrieved once per context: no second query
             result.experience = retrieved.ref if retrieved is not None else None
         return result
 
     def _plan(self, scene: Scene, budget_s: float, seed: int, context,
-              start_path: Sequence[Sequence[float]] | None) -> PlanResult:
+              start_path: Sequence[Sequence[float]] | None, known_goals: Sequence[Sequence[float]]) -> PlanResult:
         t0 = time.perf_counter()
         budget_s = float(budget_s)
         deadline = t0 + budget_s
@@ -591,7 +604,7 @@ class OmplPlanner:
                                              rng, world.goal)
             details["experience_goal_hints"] = len(hints)
         gs = sample_cutting_goals(world, rng, t0 + opts.goal_fraction * budget_s,
-                                  t0 + opts.goal_fraction_max * budget_s, opts, valid_q, hints)
+                                  t0 + opts.goal_fraction_max * budget_s, opts, valid_q, hints, known_goals)
         timing["goal_sampling_s"] = gs.time_s
         details["goal_sampling"] = {k: v for k, v in asdict(gs).items() if k != "goals"}
         details["goal_states"] = len(gs.goals)

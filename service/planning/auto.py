@@ -2,51 +2,65 @@
 
 Within one budget:
 
-1. **augment**: the augment agent (`AugmentPlanner`: the SAC policy reconstructed with the retrieved
-   experience, shortcut) for at most `AUGMENT_STEPS` steps and `AUGMENT_SHARE` of the budget. Its success ends
-   the plan (`details.stage = "augment"`): the short, direct motion the learned agent makes.
-2. **sampler**: otherwise AORRTC, stopped at its first solution, in the time left (its search ends 0.2 s before
-   the deadline), from `start_joints` *and from every configuration the augment agent reached* (its executed
-   moves are a valid path, `start_path`: a search rooted where the agent got stuck, often a straight motion from
-   a cutting pose, keeps that part of its motion). As `ompl:aorrtc+experience`, the goal set starts with
-   cutting poses drawn from the same retrieved experience's pose GMMs of k's cell, IK-solved and validated, then
-   the usual sampling of the goal region. The first solution is shortened for the tool path
-   (`service.sim.shortcut`: greedy shortcuts, a switch to another configuration of the goal set, partial
-   shortcuts) for at most `SAMPLER_OPTIONS["shortcut_s"]` (`details.stage = "sampler"`; `details.start_path`,
-   `details.shortcut`).
+1. **choice**: the cutting approach the augment agent observes (`service.agent.extension.chosen`, the
+   demonstrator's `choose_approach`: hand clearance, IK reachability, then dry runs of its step rule in the
+   planning World), made first and memoised, so that the agent's first step finds it. It may take until
+   `AUGMENT_SHARE` of the budget (`details.choice`: reached, dry_runs, truncated).
+2. **augment**: where the choice's dry run reached the cutting pose, the augment agent (`AugmentPlanner`: the SAC
+   policy reconstructed with the retrieved experience, shortcut) for at most `AUGMENT_STEPS` steps, until
+   `AUGMENT_SHARE` of the budget. Its success ends the plan (`details.stage = "augment"`): the learned agent's
+   short, direct motion. Where the dry run did not reach (or the choice ran out of time) the agent is not run
+   (`details.augment.skipped`): it imitates that step rule, and on the tuning split it solved 3 of the 38 scenes
+   where the step rule's dry run failed, with 100 steps and 10 s (39 of the 62 where it reached).
+3. **demonstration**: where the agent failed but the dry run reached, the dry run is the plan, shortcut as the
+   agent's (`details.stage = "demonstration"`): virtual execution in the planning World, each move checked as the
+   agent's are, already paid for by the choice.
+4. **sampler**: otherwise AORRTC, stopped at its first solution, in the time left (its search ends 0.2 s before
+   the deadline), from `start_joints` *and from every configuration of the executed moves*: the agent's where it
+   ran, else the dry run's (`start_path`: a search rooted where the motion got stuck, often a straight motion to
+   a cutting pose, keeps that part of it). The goal set starts with the choice's cutting configurations (its
+   reachable candidates': valid, with a free straight-in), then, as `ompl:aorrtc+experience`, cutting poses
+   drawn from the retrieved experience's pose GMMs of k's cell, IK-solved and validated, then the usual sampling
+   of the goal region. The first solution is shortened for the tool path (`service.sim.shortcut`: greedy
+   shortcuts, a switch to another configuration of the goal set, partial shortcuts) for at most
+   `SAMPLER_OPTIONS["shortcut_s"]` (`details.stage = "sampler"`; `details.start_path`, `details.shortcut`).
 
-Both stages plan in the context's planning World (one margin, one goal region) and share its retrieval (the
-experience is retrieved once). The caller judges the result with the contract's checker as for every planner.
-`timing` carries `augment_stage` and `sampler_stage` (seconds), `details.augment` what the first stage did.
+Every stage plans in the context's planning World (one margin, one goal region) and they share its retrieval
+(the experience is retrieved once). The caller judges the result with the contract's checker as for every
+planner. `timing` carries `choice_stage`, `augment_stage`, `demonstration_stage` and `sampler_stage` (seconds),
+`details.augment` what the agent did.
 
 The stage parameters were chosen on the v2 `experience` split (a tuning split: never a test set) by two-fold
 cross-validation: scenes experience-0000..0049 planned with a base of only the other half's experiences
 (`models/experiences.json` filtered by `source_scene_id`), and the other way round, so that no scene met its own
 experience; README "auto" has the variants measured. The sampler's algorithm was then decided on the old split's
 `experience` scenes as well (`SAMPLER`), whose narrow passages the v2 ones do not match. All of that was measured
-with the 20-D actor (`models/actor-v2-20d.pt`). With the shipped actor, which also observes its scene's chosen
-approach (the choice, ~0.3 s, is part of the augment stage), the same parameters were checked on v2 `experience`
-with `bench.planners --leave-one-out` (each scene without its own experience in the base): the augment stage solved
-36 of 100 (the augment planner alone 42, with its 100 steps), `auto` 98 %, median 0.65 s.
+with the 20-D actor (`models/actor-v2-20d.pt`) on a fast machine. The choice, the dry-run gate and the
+demonstration stage came with the shipped actor, which observes its scene's chosen approach, on a machine about
+three times slower, where the choice takes a median 0.8 s of the 2 s (1.4 s on simple scenes): measured on v2
+`experience` with `bench.planners --leave-one-out`, `auto` and AORRTC in one command each (README "auto").
 """
 from __future__ import annotations
 
 import time
 
+from service.agent.extension import chosen
 from service.baselines.ompl_planners import EXPERIENCE_GOALS, OmplPlanner
-from service.planning.augment import AugmentPlanner
+from service.planning.augment import SMOOTH_RESERVE_S, AugmentPlanner, shortcut_result
 from service.scene.models import PlanResult, Scene
+from service.sim.checker import tool_path_length
 
 AUGMENT_SHARE = 0.6
-"""Share of the budget the augment stage may use at most. Since `AUGMENT_STEPS` it rarely binds (the stage took a
-median 0.25 s, p90 0.6 s, in the cross-validation of the module docstring)."""
+"""Share of the budget the choice and the augment agent may use together. On a fast machine it rarely bound (the
+stage took a median 0.25 s, p90 0.6 s, in the cross-validation of the module docstring); on the slow one 0.4
+instead solved 88 against 90 of 100 tuning scenes (README "auto")."""
 
 AUGMENT_STEPS = 30
 """Step limit of the augment stage (the augment planner alone has MAX_STEPS = 100). On the v2 `experience` split
 (two-fold cross-validation, module docstring) the augment agent solved 15 of 100 scenes: 9 within 28 steps (all
 within 0.75 s), the other 6 after 55-85 steps and 0.6-2.1 s; its 85 failures took a median 0.62 s, 36 of them
 the full 100 steps. With 30 steps the stage's median fell from 0.57 s to 0.27 s, and what the agent reached still
-seeds the sampler (`start_path`)."""
+seeds the sampler (`start_path`). (Measured before the choice, the gate and the demonstration stage existed.)"""
 
 SAMPLER = "aorrtc"
 """OMPL algorithm of the sampler stage (stopped at its first solution). RRT-Connect gets there sooner, but fails
@@ -72,10 +86,14 @@ class AutoPlanner:
     name = "auto"
 
     def __init__(self, augment_share: float = AUGMENT_SHARE, experience_goals: int = EXPERIENCE_GOALS,
-                 augment_steps: int = AUGMENT_STEPS, sampler: str = SAMPLER, **sampler_options):
+                 augment_steps: int = AUGMENT_STEPS, sampler: str = SAMPLER, demonstration: bool = True,
+                 dry_run_gate: bool = True, **sampler_options):
+        """`demonstration`: a dry run of the choice that reached the cutting pose is the plan when the agent
+        fails; `dry_run_gate`: the augment agent runs only where that dry run reached (module docstring)."""
         if not 0.0 < augment_share < 1.0:
             raise ValueError("augment_share must lie in (0, 1)")
         self.augment_share = float(augment_share)
+        self.demonstration, self.dry_run_gate = bool(demonstration), bool(dry_run_gate)
         self.augment = AugmentPlanner(max_steps=int(augment_steps))
         self.sampler = OmplPlanner(sampler, name=self.name, experience_goals=int(experience_goals),
                                    stop_on_first=True, **{**SAMPLER_OPTIONS, **sampler_options})
@@ -87,21 +105,57 @@ class AutoPlanner:
     def plan(self, scene: Scene, *, budget_s: float = 2.0, seed: int = 0, context) -> PlanResult:
         t0 = time.monotonic()
         deadline = t0 + float(budget_s)
-        first = self.augment.plan(scene, budget_s=self.augment_share * float(budget_s), seed=seed, context=context)
-        t1 = time.monotonic()
-        if first.success:
-            first.planner = self.name
-            first.details["stage"] = "augment"
-            first.timing.update(augment_stage=t1 - t0, sampler_stage=0.0)
-            return first
-        result = self.sampler.plan(scene, budget_s=max(0.0, deadline - t1), seed=seed, context=context,
-                                   start_path=first.joint_path if len(first.joint_path) > 1 else None)
-        t2 = time.monotonic()
-        result.planning_time_s = t2 - t0
-        result.experience = result.experience or first.experience
-        result.details["stage"] = "sampler"
-        result.details["augment"] = {"failure": first.failure.value if first.failure else None,
-                                     "steps": first.steps, "planning_time_s": first.planning_time_s,
-                                     "reconstruction": first.details.get("reconstruction")}
-        result.timing.update(augment_stage=t1 - t0, sampler_stage=t2 - t1)
+        share_end = t0 + self.augment_share * float(budget_s)
+        world = context.world(scene)
+        # the approach the augment agent observes (memoised: its first step finds it made)
+        choice = chosen(world, deadline=share_end)
+        timing = {"choice_stage": time.monotonic() - t0, "augment_stage": 0.0, "demonstration_stage": 0.0,
+                  "sampler_stage": 0.0}
+        details = {"choice": {"reached": choice.reached, "dry_runs": choice.dry_runs,
+                              "truncated": choice.truncated}}
+
+        def finish(result: PlanResult, stage: str) -> PlanResult:
+            result.planner = self.name
+            result.planning_time_s = time.monotonic() - t0
+            result.details.update(details, stage=stage)
+            result.timing.update(timing)
+            return result
+
+        first = None
+        if choice.reached or not self.dry_run_gate:
+            t1 = time.monotonic()
+            first = self.augment.plan(scene, budget_s=max(0.0, share_end - t1), seed=seed, context=context)
+            timing["augment_stage"] = time.monotonic() - t1
+            if first.success:
+                return finish(first, "augment")
+            details["augment"] = {"failure": first.failure.value if first.failure else None,
+                                  "steps": first.steps, "planning_time_s": first.planning_time_s,
+                                  "reconstruction": first.details.get("reconstruction")}
+        else:
+            details["augment"] = {"skipped": "the demonstrator's dry run did not reach the cutting pose"}
+        if self.demonstration and choice.reached:
+            t2 = time.monotonic()
+            demo = self._demonstration(scene, choice, world, deadline)
+            timing["demonstration_stage"] = time.monotonic() - t2
+            demo.experience = first.experience if first is not None else None
+            return finish(demo, "demonstration")
+        # a search rooted on executed moves keeps them: the agent's where it ran, else the demonstrator's
+        moves = first.joint_path if first is not None else (choice.dry_path if choice.dry_path is not None else [])
+        t3 = time.monotonic()
+        result = self.sampler.plan(scene, budget_s=max(0.0, deadline - t3), seed=seed, context=context,
+                                   start_path=moves if len(moves) > 1 else None, goals=choice.cutting_configurations)
+        timing["sampler_stage"] = time.monotonic() - t3
+        if result.experience is None and first is not None:
+            result.experience = first.experience
+        return finish(result, "sampler")
+
+    @staticmethod
+    def _demonstration(scene: Scene, choice, world, deadline: float) -> PlanResult:
+        """The choice's dry run that reached the cutting pose as a plan, shortcut as the augment agent's."""
+        path = choice.dry_path
+        result = PlanResult(scene_id=scene.id, planner=AutoPlanner.name, success=True, failure=None,
+                            joint_path=path.tolist(), tool_path=[world.fk(q).as_list() for q in path],
+                            path_length_m=tool_path_length(world, path), planning_time_s=0.0,
+                            steps=len(path) - 1)
+        shortcut_result(result, world, deadline - SMOOTH_RESERVE_S)
         return result

@@ -169,16 +169,20 @@ def test_an_extension_extends_the_observation_without_changing_the_first_20(scen
 
 
 def test_the_approach_extension_is_the_demonstrators_choice(scene):
-    from service.agent.extension import chosen_approach, scene_extension
+    from service.agent.extension import chosen, chosen_approach, scene_extension
     from service.agent.scripted import choose_approach
     from service.scene.frames import scene_frame
-    from service.sim.world import PLANNING
+    from service.sim.world import PLANNING, GoalRegion
 
     frame = scene_frame(scene)
     with PLANNING.build(scene) as world:
         choice = choose_approach(world, frame).approach
         extra = scene_extension("approach", world, frame)
         assert chosen_approach(world, frame) is chosen_approach(world, frame)  # memoised per scene content
+        default = chosen(world, frame)
+        world.goal = GoalRegion(delta=0.5 * world.goal.delta, epsilon=world.goal.epsilon)
+        # whether a dry run reached depends on the goal region a request asks for: a stricter one is its own entry
+        assert chosen(world, frame) is not default and chosen(world, frame) is chosen(world, frame)
     assert extra.shape == (ob.APPROACH_DIM,) and np.all(np.abs(extra) <= 1.0)
     np.testing.assert_allclose(extra[:3], choice.direction, atol=1e-6)
     np.testing.assert_allclose(extra[3:], choice.rolls[0], atol=1e-6)

@@ -121,8 +121,8 @@ def test_goal_samples_are_cutting_configurations(wall_scene):
 
 
 def test_known_cutting_configurations_start_the_goal_set_where_they_pass_its_tests(wall_scene):
-    """A configuration known beforehand (the approach choice's) is kept first; one outside the goal region or in
-    collision is not, whoever supplied it."""
+    """A configuration known beforehand (the approach choice's) is kept first; one outside the goal region, or
+    too near one kept, is not, whoever supplied it."""
     import time
 
     with PLANNING.build(wall_scene) as w:
@@ -132,8 +132,9 @@ def test_known_cutting_configurations_start_the_goal_set_where_they_pass_its_tes
                                      valid).goals
         start = np.asarray(wall_scene.start_joints, float)
         assert not w.is_cutting_pose(start)
+        t = time.perf_counter()
         gs = sample_cutting_goals(w, np.random.default_rng(1), t + 5.0, t + 5.0, OmplOptions(max_goals=2), valid,
-                                  known=[found[1], start])
+                                  known=[found[1], start, found[1] + 1e-3])
         assert gs.known == 1 and np.array_equal(gs.goals[0], found[1]) and len(gs.goals) == 2
         for q in gs.goals:
             assert w.is_cutting_pose(q) and valid(q)

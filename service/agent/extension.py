@@ -8,10 +8,11 @@ alike, so that what an actor sees is the same everywhere.
   reachability and dry runs of its step rule in the planning World, from what the scene says at run time), as
   `observation.approach_features`. The actor is then told which way to go in, and left to learn how.
 
-`chosen` (the whole `scripted.Choice`, its dry run included) and `chosen_approach` are memoised per scene content
-and World margin (choose_approach is deterministic, and costs ~0.3 s a scene): a training worker meets each scene
-many times, a robot calling `/v1/step` once per move, and `auto` reads the dry run of the choice its augment stage
-made. The benchmark harness calls `forget_choices` before every plan, so that each plan pays for its own choice.
+`chosen` (the whole `scripted.Choice`, its dry run included) and `chosen_approach` are memoised per scene content,
+World margin and goal region (choose_approach is deterministic, and costs 0.2-1.6 s a scene; whether its dry run
+reached depends on the goal region, which a request may make stricter): a training worker meets each scene many
+times, a robot calling `/v1/step` once per move, and `auto`'s augment agent finds the choice `auto` made. The
+benchmark harness calls `forget_choices` before every plan, so that each plan pays for its own choice.
 """
 from __future__ import annotations
 
@@ -28,18 +29,18 @@ from service.scene.frames import TargetFrame
 CHOICE_CACHE = 4096
 """Scenes whose choice a process keeps (a few kB each, the dry run's path included)."""
 
-_choices: LRU[tuple[str, float], Choice] = LRU(CHOICE_CACHE)
+_choices: LRU[tuple[str, float, float, float], Choice] = LRU(CHOICE_CACHE)
 _choices_lock = threading.Lock()
 
 
-def _scene_key(world) -> tuple[str, float]:
+def _scene_key(world) -> tuple[str, float, float, float]:
     content = world.scene.model_dump_json().encode()
-    return hashlib.sha256(content).hexdigest(), float(world.margin)
+    return hashlib.sha256(content).hexdigest(), float(world.margin), float(world.goal.delta), float(world.goal.epsilon)
 
 
 def chosen(world, frame: TargetFrame | None = None, deadline: float | None = None) -> Choice:
-    """`choose_approach(world, frame, deadline=deadline)`, computed once per scene content and margin in this
-    process; a choice the deadline cut short is returned but not kept."""
+    """`choose_approach(world, frame, deadline=deadline)`, computed once per scene content, margin and goal region
+    in this process; a choice the deadline cut short is returned but not kept."""
     key = _scene_key(world)
     with _choices_lock:
         hit = _choices.get(key)
@@ -57,7 +58,7 @@ def chosen_approach(world, frame: TargetFrame | None = None, deadline: float | N
 
 
 def forget_choices() -> None:
-    """Empty this process's memo of chosen approaches."""
+    """Empty this process's memo of choices."""
     with _choices_lock:
         _choices.clear()
 

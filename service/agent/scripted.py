@@ -341,8 +341,8 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
     best, dry_runs = None, 0
     # With nothing reachable the fixed approach is taken untried: it is one of the candidates (theta 0, no tilt),
     # and its dry run reached the cutting pose on none of the 26 scenes without a reachable candidate among the
-    # first 100 of v2 `experience` and of v2 `train` (tuning splits), at a median 0.24 s of 0.71 s (this 2-core
-    # machine, December 18 night)
+    # first 100 of v2 `experience` and of v2 `train` (tuning splits), at a median 0.24 s of 0.71 s (README
+    # "auto", December 18 night)
     for cost, approach in scored[:max_dry_runs] if len(scored) > 1 else ():
         if late():
             break

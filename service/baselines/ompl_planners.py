@@ -50,7 +50,8 @@ Problem set-up, identical for every algorithm:
   simplifier): `service.sim.shortcut.shortcut_tool_path` on the verified path for at most `shortcut_s`: greedy
   shortcuts, a switch to another configuration of the goal set, then partial shortcuts, all for the tool path
   the checker measures (`details["shortcut"]`).
-- **Start path** (`plan(..., start_path=)`, `auto` passes the augment agent's executed moves): a valid path
+- **Start path** (`plan(..., start_path=)`, `auto` passes the augment agent's or the dry run's executed moves;
+  `plan(..., goals=)` takes known cutting configurations, `auto`'s approach choice's, first in the goal set): a valid path
   from start_joints that stopped short of the goal. Every configuration of it is an OMPL start state
   (`addStartState`), so the trees grow from all of them, and a solution rooted at one is returned behind the
   part of the start path leading there; the straight-line check to the goals is also tried from its end,
@@ -392,7 +393,8 @@ def sample_cutting_goals(world: World, rng: np.random.Generator, soft_deadline: 
     (after the grid, a goal found earlier replaces the rest pose half of the time), and the first solution
     that is in the goal region (`World.is_cutting_pose`), valid and not within `opts.goal_min_separation` of a
     kept one is kept. `hints` (e.g. `experience_cutting_poses`) are tried before the grid. `known` configurations
-    (e.g. those `auto`'s approach choice solved) are kept first, each where it passes the same tests."""
+    (e.g. those `auto`'s approach choice solved) are kept first, each where it is in the goal region, valid and
+    separated from those kept (no hand test: they are configurations, not poses)."""
     scene = world.scene
     frame = scene_frame(scene)
     spec = world.spec

@@ -9,8 +9,8 @@ Within one budget:
 2. **augment**: where the choice's dry run reached the cutting pose, the augment agent (`AugmentPlanner`: the SAC
    policy reconstructed with the retrieved experience, shortcut) for at most `AUGMENT_STEPS` steps, until
    `AUGMENT_SHARE` of the budget. Its success ends the plan (`details.stage = "augment"`): the learned agent's
-   short, direct motion. Where the dry run did not reach (or the choice ran out of time) the agent is not run
-   (`details.augment.skipped`): it imitates that step rule, and on the tuning split it solved 3 of the 38 scenes
+   short, direct motion. Where the dry run did not reach (a choice out of time before a dry run reached included)
+   the agent is not run (`details.augment.skipped`): it imitates that step rule, and on the tuning split it solved 3 of the 38 scenes
    where the step rule's dry run failed, with 100 steps and 10 s (39 of the 62 where it reached).
 3. **demonstration**: where the agent failed but the dry run reached, the dry run is the plan, shortcut as the
    agent's (`details.stage = "demonstration"`): virtual execution in the planning World, each move checked as the
@@ -19,7 +19,7 @@ Within one budget:
    the deadline), from `start_joints` *and from every configuration of the executed moves*: the agent's where it
    ran, else the dry run's (`start_path`: a search rooted where the motion got stuck, often a straight motion to
    a cutting pose, keeps that part of it). The goal set starts with the choice's cutting configurations (its
-   reachable candidates': valid, with a free straight-in), then, as `ompl:aorrtc+experience`, cutting poses
+   reachable candidates': valid, with a free straight-in; up to 12, so they may fill the 8 goals), then, as `ompl:aorrtc+experience`, cutting poses
    drawn from the retrieved experience's pose GMMs of k's cell, IK-solved and validated, then the usual sampling
    of the goal region. The first solution is shortened for the tool path (`service.sim.shortcut`: greedy
    shortcuts, a switch to another configuration of the goal set, partial shortcuts) for at most
@@ -37,7 +37,7 @@ experience; README "auto" has the variants measured. The sampler's algorithm was
 `experience` scenes as well (`SAMPLER`), whose narrow passages the v2 ones do not match. All of that was measured
 with the 20-D actor (`models/actor-v2-20d.pt`) on a fast machine. The choice, the dry-run gate and the
 demonstration stage came with the shipped actor, which observes its scene's chosen approach, on a machine about
-three times slower, where the choice takes a median 0.8 s of the 2 s (1.4 s on simple scenes): measured on v2
+three times slower, where an unhurried choice takes a median 0.8 s (1.4 s on simple scenes): measured on v2
 `experience` with `bench.planners --leave-one-out`, `auto` and AORRTC in one command each (README "auto").
 """
 from __future__ import annotations
@@ -118,7 +118,7 @@ class AutoPlanner:
             result.planner = self.name
             result.planning_time_s = time.monotonic() - t0
             result.details.update(details, stage=stage)
-            result.timing.update(timing)
+            result.timing.update(timing, total=result.planning_time_s)
             return result
 
         first = None
@@ -133,11 +133,12 @@ class AutoPlanner:
                                   "reconstruction": first.details.get("reconstruction")}
         else:
             details["augment"] = {"skipped": "the demonstrator's dry run did not reach the cutting pose"}
-        if self.demonstration and choice.reached:
+        # the dry run ended in the goal region of this World (the memo is keyed by it); checked, not assumed
+        if self.demonstration and choice.reached and world.is_cutting_pose(choice.dry_path[-1]):
             t2 = time.monotonic()
             demo = self._demonstration(scene, choice, world, deadline)
             timing["demonstration_stage"] = time.monotonic() - t2
-            demo.experience = first.experience if first is not None else None
+            demo.experience = first.experience  # a reached dry run lets the agent run
             return finish(demo, "demonstration")
         # a search rooted on executed moves keeps them: the agent's where it ran, else the demonstrator's
         moves = first.joint_path if first is not None else (choice.dry_path if choice.dry_path is not None else [])

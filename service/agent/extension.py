@@ -16,7 +16,6 @@ benchmark harness calls `forget_choices` before every plan, so that each plan pa
 """
 from __future__ import annotations
 
-import hashlib
 import threading
 
 import numpy as np
@@ -25,6 +24,7 @@ from service.agent.observation import EXTENSIONS, approach_features, fan_feature
 from service.agent.scripted import Approach, Choice, choose_approach
 from service.lru import LRU
 from service.scene.frames import TargetFrame
+from service.scene.models import scene_digest
 
 CHOICE_CACHE = 4096
 """Scenes whose choice a process keeps (a few kB each, the dry run's path included)."""
@@ -34,8 +34,8 @@ _choices_lock = threading.Lock()
 
 
 def _scene_key(world) -> tuple[str, float, float, float]:
-    content = world.scene.model_dump_json().encode()
-    return hashlib.sha256(content).hexdigest(), float(world.margin), float(world.goal.delta), float(world.goal.epsilon)
+    return (scene_digest(world.scene.model_dump(mode="json")), float(world.margin), float(world.goal.delta),
+            float(world.goal.epsilon))
 
 
 def chosen(world, frame: TargetFrame | None = None, deadline: float | None = None) -> Choice:

@@ -24,7 +24,7 @@ from service.experience.experience import Experience
 from service.experience.similarity import FeatureIndex, Match, RetrievalFeatures
 from service.lru import LRU
 from service.planning.errors import Unavailable
-from service.scene.models import ExperienceRef, PlanResult, Scene
+from service.scene.models import ExperienceRef, PlanResult, Scene, scene_digest
 from service.sim.world import PLANNING, GoalRegion, World, WorldConfig, WorldStats
 
 
@@ -105,8 +105,6 @@ class WorldProvider:
 
 
 def _scene_key(scene: Scene) -> str:
-    from service.store.repository import scene_digest
-
     return scene_digest(scene.model_dump(mode="json"))
 
 

@@ -69,7 +69,7 @@ class PlanTask:
     scene: dict[str, Any]
     """The scene document (`pickbrain.scene/1`, validated by the API)."""
     digest: str
-    """Its content id (`service.store.repository.scene_digest`): the key of the worker's caches."""
+    """Its content id (`service.scene.models.scene_digest`): the key of the worker's caches."""
     planner: str
     budget_s: float
     seed: int

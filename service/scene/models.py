@@ -6,6 +6,8 @@ Checks that need the simulator (start configuration in collision) live in `servi
 from __future__ import annotations
 
 import enum
+import hashlib
+import json
 import math
 from typing import Annotated, Any, Literal, Union
 
@@ -239,3 +241,10 @@ class PlanResult(BaseModel):
 def load_scene(path: str) -> Scene:
     with open(path, "rb") as f:
         return Scene.model_validate_json(f.read())
+
+
+def scene_digest(scene: dict[str, Any]) -> str:
+    """sha256 hex of the canonical JSON (sorted keys, no spaces, UTF-8); NaN or infinity is a ValueError. The
+    content id of a scene: the store's key and the workers' and the choice memo's cache key."""
+    canonical = json.dumps(scene, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+    return hashlib.sha256(canonical.encode("utf-8")).hexdigest()

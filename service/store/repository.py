@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-import json
 import math
 import uuid
 from collections import Counter
@@ -23,6 +22,7 @@ from sqlalchemy import delete, func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from service.scene.models import scene_digest
 from service.store.models import (
     API_KEY_ROLES,
     ID_LENGTH,
@@ -329,12 +329,6 @@ def iter_experience_features(session: Session, robot: str) -> Iterator[Experienc
 
 
 # --- scenes -----------------------------------------------------------------------------------------------
-
-
-def scene_digest(scene: dict[str, Any]) -> str:
-    """sha256 hex of the canonical JSON (sorted keys, no spaces, UTF-8); NaN or infinity is a ValueError."""
-    canonical = json.dumps(scene, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
-    return _sha256(canonical)
 
 
 def put_scene(session: Session, scene: dict[str, Any]) -> str:

@@ -67,7 +67,7 @@ from service.agent.observation import (ACT_DIM, COLLISION, GAMMA, LAMBDA, OBS_DI
 from service.scene.frames import TargetFrame, scene_frame
 from service.baselines.ompl_planners import cutting_quaternion, hand_proxy
 from service.scene.geometry import quat_angle, quat_multiply, quat_to_matrix, slerp, z_axis
-from service.scene.models import PlanResult
+from service.scene.models import Failure, PlanResult
 
 PRE_CUT = 0.08
 """Distance (m) of the pre-cut point from k, back along the approach."""
@@ -204,7 +204,8 @@ class Choice:
     cost: float
     time_s: float
     truncated: bool = False
-    """The deadline passed before the choice was complete: `approach` is the best found by then (the nearest dry
+    """The deadline passed before the choice was complete, or stopped a dry run (its rollout does not begin a step
+    that would end past it): `approach` is the best found by then (the nearest dry
     run, else the cheapest reachable candidate, else the fixed approach), not what an unhurried choice would
     pick."""
     dry_path: np.ndarray | None = field(default=None, compare=False)
@@ -307,9 +308,8 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
             poses += 1
             penalty = 0.0
             for s in (*STRAIGHT_IN, pre_cut):
-                near = proxy.penetration(k + s * back, quat, obstacles, CLEAR_MARGIN)
-                # the cheap wide query first: only a pose with something near needs the exact test
-                if near > 0.0 and proxy.penetration(k + s * back, quat, obstacles, world.margin) > 0.0:
+                near, inside = proxy.penetrations(k + s * back, quat, obstacles, (CLEAR_MARGIN, world.margin))
+                if inside > 0.0:
                     break
                 penalty += near
             else:
@@ -338,7 +338,7 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
     finally:
         proxy.park()
     scored.append((math.nan, Approach(pre_cut=pre_cut)))
-    best, dry_runs = None, 0
+    best, dry_runs, cut_short = None, 0, False
     # With nothing reachable the fixed approach is taken untried: it is one of the candidates (theta 0, no tilt),
     # and its dry run reached the cutting pose on none of the 26 scenes without a reachable candidate among the
     # first 100 of v2 `experience` and of v2 `train` (tuning splits), at a median 0.24 s of 0.71 s (README
@@ -353,7 +353,10 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
             best = (d, cost, approach, plan)
         if d <= world.goal.delta:
             break
-    truncated = late()
+        if plan.failure is Failure.timeout:  # the rollout stopped before its slowest step would pass the deadline
+            cut_short = True
+            break
+    truncated = cut_short or late()
     # no dry run made (nothing reachable, or a deadline before the first): the cheapest candidate, which the
     # first dry run would have tried
     _, cost, approach, plan = best if best is not None else (math.inf, *scored[0], None)

@@ -322,15 +322,22 @@ class HandProxy:
     def penetration(self, position, quaternion, obstacles: frozenset, margin: float) -> float:
         """How far (m, summed over contact points) the tool-rigid links come inside `margin` of the bodies
         in `obstacles` at this tool pose; 0 when they stay clear."""
+        return self.penetrations(position, quaternion, obstacles, (margin,))[0]
+
+    def penetrations(self, position, quaternion, obstacles: frozenset, margins: tuple[float, ...]) -> list[float]:
+        """`penetration` for several margins (each below Bullet's 0.02 m contact threshold) from one contact
+        pass: a pose's wide and exact queries cost one collision detection instead of two."""
         c = self.client
         pos, orn = c.multiplyTransforms(list(position), list(quaternion), *self._tool_inv)
         c.resetBasePositionAndOrientation(self.body, pos, orn)
         c.performCollisionDetection()
-        depth = 0.0
+        depths = [0.0] * len(margins)
         for cp in c.getContactPoints(bodyA=self.body):
-            if cp[3] in self.rigid_links and cp[2] in obstacles and cp[8] <= margin:
-                depth += margin - cp[8] + 1e-9
-        return depth
+            if cp[3] in self.rigid_links and cp[2] in obstacles:
+                for i, margin in enumerate(margins):
+                    if cp[8] <= margin:
+                        depths[i] += margin - cp[8] + 1e-9
+        return depths
 
     def touches(self, position, quaternion, obstacles: frozenset, margin: float) -> bool:
         """Do the tool-rigid links come within `margin` of a body in `obstacles` at this tool pose?"""

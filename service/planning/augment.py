@@ -50,7 +50,9 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any
+from typing import Any, Sequence
+
+import numpy as np
 
 from service.agent.rollout import MAX_STEPS, PATIENCE, PolicyRollout, StepContext, StepDecision
 from service.experience.experience import Experience
@@ -71,14 +73,16 @@ SMOOTH_RESERVE_S = 0.02
 """Budget (s) left untouched by path shortcutting, for the caller's bookkeeping."""
 
 
-def shortcut_result(result: PlanResult, world: World, deadline: float) -> None:
-    """Shortcut a successful plan's joint path in place (the greedy pass of
-    `service.sim.shortcut.shortcut_tool_path`) where that shortens its tool path; details["smoothing"] keeps the
-    raw path's length and waypoint count, timing["smoothing"] the time taken."""
-    short = shortcut_tool_path(world, result.joint_path, deadline)
+def shortcut_result(result: PlanResult, world: World, deadline: float, *, goals: Sequence[np.ndarray] = (),
+                    rng: np.random.Generator | None = None, patience: int = 0) -> None:
+    """Shortcut a successful plan's joint path in place (`service.sim.shortcut.shortcut_tool_path`: the greedy
+    pass; with `goals` (valid cutting configurations) goal switching, with `patience` > 0 partial shortcuts) where
+    that shortens its tool path; details["smoothing"] keeps the raw path's length and waypoint count,
+    timing["smoothing"] the time taken."""
+    short = shortcut_tool_path(world, result.joint_path, deadline, goals=goals, rng=rng, patience=patience)
     info = {"raw_path_length_m": float(result.path_length_m), "raw_waypoints": len(result.joint_path),
             "waypoints": len(short.joint_path), "segments_tried": sum(short.tried.values()),
-            "seconds": short.seconds}
+            "accepted": short.accepted, "seconds": short.seconds}
     if sum(short.accepted.values()):
         length = tool_path_length(world, short.joint_path)
         if length < float(result.path_length_m):

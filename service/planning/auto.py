@@ -7,13 +7,13 @@ Within one budget:
    planning World), made first and memoised, so that the agent's first step finds it. It may take until
    `AUGMENT_SHARE` of the budget (`details.choice`: reached, dry_runs, truncated).
 2. **augment**: where the choice's dry run reached the cutting pose, the augment agent (`AugmentPlanner`: the SAC
-   policy reconstructed with the retrieved experience, shortcut) for at most `AUGMENT_STEPS` steps, until
+   policy reconstructed with the retrieved experience) for at most `AUGMENT_STEPS` steps, until
    `AUGMENT_SHARE` of the budget. Its success ends the plan (`details.stage = "augment"`): the learned agent's
-   short, direct motion. Where the dry run did not reach (a choice out of time before a dry run reached included)
+   short, direct motion, shortened as the sampler's first solution is (below; `details.smoothing`). Where the dry run did not reach (a choice out of time before a dry run reached included)
    the agent is not run (`details.augment.skipped`): it imitates that step rule, and on the tuning split it solved 3 of the 38 scenes
    where the step rule's dry run failed, with 100 steps and 10 s (39 of the 62 where it reached).
-3. **demonstration**: where the agent failed but the dry run reached, the dry run is the plan, shortcut as the
-   agent's (`details.stage = "demonstration"`): virtual execution in the planning World, each move checked as the
+3. **demonstration**: where the agent failed but the dry run reached, the dry run is the plan, shortened the same
+   way (`details.stage = "demonstration"`): virtual execution in the planning World, each move checked as the
    agent's are, already paid for by the choice.
 4. **sampler**: otherwise AORRTC, stopped at its first solution, in the time left (its search ends 0.2 s before
    the deadline), from `start_joints` *and from every configuration of the executed moves*: the agent's where it
@@ -24,6 +24,9 @@ Within one budget:
    of the goal region. The first solution is shortened for the tool path (`service.sim.shortcut`: greedy
    shortcuts, a switch to another configuration of the goal set, partial shortcuts) for at most
    `SAMPLER_OPTIONS["shortcut_s"]` (`details.stage = "sampler"`; `details.start_path`, `details.shortcut`).
+   Plans of stages 2 and 3 get the same passes, for as long, their goal set the choice's cutting configurations
+   (`polish`; before December 21 only the greedy pass: on v2 `experience`, `--leave-one-out`, the paths of those
+   stages 3-5 % shorter on average, the median time 0.64 -> 0.83 s, README "auto").
 
 Every stage plans in the context's planning World (one margin, one goal region) and they share its retrieval
 (the experience is retrieved once). The caller judges the result with the contract's checker as for every
@@ -43,6 +46,8 @@ three times slower, where an unhurried choice takes a median 0.8 s (1.4 s on sim
 from __future__ import annotations
 
 import time
+
+import numpy as np
 
 from service.agent.extension import chosen
 from service.baselines.ompl_planners import EXPERIENCE_GOALS, OmplPlanner
@@ -87,14 +92,16 @@ class AutoPlanner:
 
     def __init__(self, augment_share: float = AUGMENT_SHARE, experience_goals: int = EXPERIENCE_GOALS,
                  augment_steps: int = AUGMENT_STEPS, sampler: str = SAMPLER, demonstration: bool = True,
-                 dry_run_gate: bool = True, **sampler_options):
+                 dry_run_gate: bool = True, polish: bool = True, **sampler_options):
         """`demonstration`: a dry run of the choice that reached the cutting pose is the plan when the agent
-        fails; `dry_run_gate`: the augment agent runs only where that dry run reached (module docstring)."""
+        fails; `dry_run_gate`: the augment agent runs only where that dry run reached; `polish`: the augment and
+        demonstration plans are shortened as the sampler's are (greedy, goal switching among the choice's cutting
+        configurations, partial shortcuts; else the greedy pass only) (module docstring)."""
         if not 0.0 < augment_share < 1.0:
             raise ValueError("augment_share must lie in (0, 1)")
         self.augment_share = float(augment_share)
-        self.demonstration, self.dry_run_gate = bool(demonstration), bool(dry_run_gate)
-        self.augment = AugmentPlanner(max_steps=int(augment_steps))
+        self.demonstration, self.dry_run_gate, self.polish = bool(demonstration), bool(dry_run_gate), bool(polish)
+        self.augment = AugmentPlanner(max_steps=int(augment_steps), smooth=False)
         self.sampler = OmplPlanner(sampler, name=self.name, experience_goals=int(experience_goals),
                                    stop_on_first=True, **{**SAMPLER_OPTIONS, **sampler_options})
 
@@ -125,9 +132,11 @@ class AutoPlanner:
         if choice.reached or not self.dry_run_gate:
             t1 = time.monotonic()
             first = self.augment.plan(scene, budget_s=max(0.0, share_end - t1), seed=seed, context=context)
-            timing["augment_stage"] = time.monotonic() - t1
             if first.success:
+                self._shorten(first, world, choice, deadline, seed)
+                timing["augment_stage"] = time.monotonic() - t1
                 return finish(first, "augment")
+            timing["augment_stage"] = time.monotonic() - t1
             details["augment"] = {"failure": first.failure.value if first.failure else None,
                                   "steps": first.steps, "planning_time_s": first.planning_time_s,
                                   "reconstruction": first.details.get("reconstruction")}
@@ -136,7 +145,7 @@ class AutoPlanner:
         # the dry run ended in the goal region of this World (the memo is keyed by it); checked, not assumed
         if self.demonstration and choice.reached and world.is_cutting_pose(choice.dry_path[-1]):
             t2 = time.monotonic()
-            demo = self._demonstration(scene, choice, world, deadline)
+            demo = self._demonstration(scene, choice, world, deadline, seed)
             timing["demonstration_stage"] = time.monotonic() - t2
             demo.experience = first.experience  # a reached dry run lets the agent run
             return finish(demo, "demonstration")
@@ -150,13 +159,23 @@ class AutoPlanner:
             result.experience = first.experience
         return finish(result, "sampler")
 
-    @staticmethod
-    def _demonstration(scene: Scene, choice, world, deadline: float) -> PlanResult:
-        """The choice's dry run that reached the cutting pose as a plan, shortcut as the augment agent's."""
+    def _shorten(self, result: PlanResult, world, choice, deadline: float, seed: int) -> None:
+        """Shortcut an augment or demonstration plan in place: with `polish` as the sampler stage shortens its
+        first solution (same time limit and patience), else the augment agent's greedy pass."""
+        if not self.polish:
+            shortcut_result(result, world, deadline - SMOOTH_RESERVE_S)
+            return
+        opts = self.sampler.options
+        shortcut_result(result, world, min(time.monotonic() + opts.shortcut_s, deadline - SMOOTH_RESERVE_S),
+                        goals=choice.cutting_configurations, rng=np.random.default_rng(seed),
+                        patience=opts.shortcut_patience)
+
+    def _demonstration(self, scene: Scene, choice, world, deadline: float, seed: int) -> PlanResult:
+        """The choice's dry run that reached the cutting pose as a plan, shortened (`_shorten`)."""
         path = choice.dry_path
         result = PlanResult(scene_id=scene.id, planner=AutoPlanner.name, success=True, failure=None,
                             joint_path=path.tolist(), tool_path=[world.fk(q).as_list() for q in path],
                             path_length_m=tool_path_length(world, path), planning_time_s=0.0,
                             steps=len(path) - 1)
-        shortcut_result(result, world, deadline - SMOOTH_RESERVE_S)
+        self._shorten(result, world, choice, deadline, seed)
         return result

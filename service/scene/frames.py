@@ -7,6 +7,7 @@ and experiences are expressed in T_k so that what was learnt in one scene transf
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -32,8 +33,9 @@ class TargetFrame:
         y = np.cross(z, x)
         return cls(origin=k, rotation=np.stack([x, y, z], axis=1))
 
-    @property
+    @cached_property
     def quaternion(self) -> np.ndarray:
+        """(4,) T_k's orientation in the world frame (kept: every `quat_to_world` needs it)."""
         return matrix_to_quat(self.rotation)
 
     def point_to_local(self, p: np.ndarray) -> np.ndarray:

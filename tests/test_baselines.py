@@ -108,6 +108,18 @@ def test_reruns_reproduce(wall_scene):
     assert np.array_equal(np.asarray(a.joint_path), np.asarray(b.joint_path))
 
 
+def test_a_first_solution_is_improved_for_improve_s_then_the_search_stops(wall_scene):
+    """The same seed finds the same first solution; improving it for 0.5 s never makes it longer (joint space,
+    OMPL's objective), and the search then stops instead of running to its budget."""
+    options = dict(stop_on_first=True, max_goals=4, simplify=False)
+    first = _plan(get_planner("ompl:aorrtc", **options), wall_scene, BUDGET_S)
+    improved = _plan(get_planner("ompl:aorrtc", improve_s=0.5, **options), wall_scene, BUDGET_S)
+    for result in (first, improved):
+        _assert_valid_plan(wall_scene, result, "ompl:aorrtc")
+    assert improved.details["cost_raw_rad"] <= first.details["cost_raw_rad"] + 1e-9
+    assert 0.5 <= improved.timing["solve_s"] <= first.timing["solve_s"] + 0.5 + 2.0
+
+
 def test_goal_samples_are_cutting_configurations(wall_scene):
     import time
 

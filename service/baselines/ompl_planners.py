@@ -149,6 +149,9 @@ class OmplOptions:
     the harness's budget + 50 ms."""
     stop_on_first: bool = False
     """Stop anytime planners at their first exact solution (tests use it with a generous budget)."""
+    improve_s: float = 0.0
+    """With `stop_on_first`: an anytime planner goes on improving its first solution for up to this long (s, within
+    the search's end) before it stops; 0: it stops at once."""
     range: float | None = None
     """Planner's maximum extension (rad, L2); None = `DEFAULT_RANGE`, else OMPL's 0.2 x the extent."""
     samples_per_batch: int | None = None
@@ -480,6 +483,24 @@ def _checked_states(path: np.ndarray, resolution: float) -> int:
     return int(np.sum(np.maximum(1, np.ceil(steps - 1e-12))))
 
 
+def _first_then(pdef, end: float, improve_s: float):
+    """A termination test (`time.perf_counter`): true at `end`, or `improve_s` after the problem first has an exact
+    solution."""
+    found: list[float] = []
+
+    def stop() -> bool:
+        now = time.perf_counter()
+        if now >= end:
+            return True
+        if not found:
+            if not pdef.hasExactSolution():
+                return False
+            found.append(now)
+        return now >= found[0] + improve_s
+
+    return stop
+
+
 class _Abort(Exception):
     """Raised from the validity callbacks past the deadline; nanobind carries it through OMPL's C++ frames
     back to `solve`/`simplifySolution`, so a planner that never returns (AORRTC's loop, ompl/ompl#1471)
@@ -690,7 +711,7 @@ class OmplPlanner:
             ou.setLogLevel(ou.LOG_NONE)  # setSeed complains (harmlessly) once any RNG exists
             ou.RNG.setSeed(int(seed) + 1)
             ou.setLogLevel(ou.LOG_WARN)
-            if opts.stop_on_first:
+            if opts.stop_on_first and opts.improve_s <= 0.0:
                 # Anytime planners stop once the objective is satisfied; any cost satisfies this one.
                 objective = ob.PathLengthOptimizationObjective(si)
                 objective.setCostThreshold(ob.Cost(math.inf))
@@ -707,7 +728,10 @@ class OmplPlanner:
             if solve_s <= 0.0:
                 return fail(Failure.timeout, "budget spent before the search could start")
             ptc = ob.timedPlannerTerminationCondition(float(solve_s))
-            if opts.stop_on_first:  # AORRTC ignores the threshold; RRT* reports only at its end
+            if opts.stop_on_first and opts.improve_s > 0.0:
+                ptc = ob.PlannerTerminationCondition(
+                    _first_then(ss.getProblemDefinition(), time.perf_counter() + solve_s, opts.improve_s))
+            elif opts.stop_on_first:  # AORRTC ignores the threshold; RRT* reports only at its end
                 ptc = ob.plannerOrTerminationCondition(
                     ptc, ob.exactSolnPlannerTerminationCondition(ss.getProblemDefinition()))
             t_solve = time.perf_counter()

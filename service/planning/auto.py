@@ -15,7 +15,7 @@ Within one budget:
 3. **demonstration**: where the agent failed but the dry run reached, the dry run is the plan, shortened the same
    way (`details.stage = "demonstration"`): virtual execution in the planning World, each move checked as the
    agent's are, already paid for by the choice.
-4. **sampler**: otherwise AORRTC, stopped at its first solution, in the time left (its search ends 0.2 s before
+4. **sampler**: otherwise AORRTC, stopped 0.6 s after its first solution, in the time left (its search ends 0.2 s before
    the deadline), from `start_joints` *and from every configuration of the executed moves*: the agent's where it
    ran, else the dry run's (`start_path`: a search rooted where the motion got stuck, often a straight motion to
    a cutting pose, keeps that part of it). The goal set starts with the choice's cutting configurations (its
@@ -68,15 +68,19 @@ the full 100 steps. With 30 steps the stage's median fell from 0.57 s to 0.27 s,
 seeds the sampler (`start_path`). (Measured before the choice, the gate and the demonstration stage existed.)"""
 
 SAMPLER = "aorrtc"
-"""OMPL algorithm of the sampler stage (stopped at its first solution). RRT-Connect gets there sooner, but fails
+"""OMPL algorithm of the sampler stage (stopped 0.6 s after its first solution, `SAMPLER_OPTIONS`). RRT-Connect gets there sooner, but fails
 more often in narrow passages: on the old split's `experience` scenes (the first 50; the shipped v2 base holds
 none of them), `auto` solved 43 with AORRTC, as many as AORRTC alone, and 41 with RRT-Connect (median time 0.86
 vs 0.79 s); on the v2 `experience` cross-validation 97 / 97 of 100, median time 1.21 vs 0.89 s. Success first:
 the plan should never do worse than the sampler alone."""
 
 SAMPLER_OPTIONS = {"simplify": False, "shortcut_s": 0.3, "shortcut_patience": 60, "goal_fraction": 0.1,
-                   "end_reserve_s": 0.2}
-"""`OmplOptions` of the sampler stage beyond the experience goals and the stop at the first solution: no OMPL
+                   "end_reserve_s": 0.2, "improve_s": 0.6}
+"""`OmplOptions` of the sampler stage beyond the experience goals and the stop at the first solution: AORRTC goes
+on improving its first solution for up to 0.6 s (`improve_s`; on v2 `experience`, `--leave-one-out`, December 21:
+the sampler stage's tool paths a mean 0.612 -> 0.559 m over its 37 successes, as long as AORRTC's with its whole
+budget (median 0.471 vs 0.474 m on the scenes both solved; 0.517 m when stopped at the first), success unchanged,
+`auto`'s median time 0.72 -> 0.75 s; 0.3 s gave 0.595 m; README "auto"), no OMPL
 simplifier (0.26 s median on AORRTC's first solutions, 0.51 s on RRT-Connect's) but the tool-path shortcut for
 at most 0.3 s (60 failed partial shortcuts in a row end it sooner), and goal sampling that may stop at a tenth of
 the stage's budget once a goal is found (a quarter for the plain baselines). Chosen among the variants of README

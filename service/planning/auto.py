@@ -7,11 +7,12 @@ Within one budget:
    planning World), made first and memoised, so that the agent's first step finds it. It may take until
    `AUGMENT_SHARE` of the budget (`details.choice`: reached, dry_runs, truncated).
 2. **augment**: where the choice's dry run reached the cutting pose, the augment agent (`AugmentPlanner`: the SAC
-   policy reconstructed with the retrieved experience) for at most `AUGMENT_STEPS` steps, until
-   `AUGMENT_SHARE` of the budget. Its success ends the plan (`details.stage = "augment"`): the learned agent's
-   short, direct motion, shortened as the sampler's first solution is (below; `details.smoothing`). Where the dry run did not reach (a choice out of time before a dry run reached included)
-   the agent is not run (`details.augment.skipped`): it imitates that step rule, and on the tuning split it solved 3 of the 38 scenes
-   where the step rule's dry run failed, with 100 steps and 10 s (39 of the 62 where it reached).
+   policy reconstructed with the retrieved experience) for at most `AUGMENT_STEPS` steps, until `AUGMENT_SHARE` of
+   the budget. Its success ends the plan (`details.stage = "augment"`): the learned agent's short, direct motion,
+   shortened as the sampler's solution is (below; `details.smoothing`). Where the dry run did not reach (a choice
+   out of time before a dry run reached included) the agent is not run (`details.augment.skipped`): it imitates
+   that step rule, and on the tuning split it solved 3 of the 38 scenes where the step rule's dry run failed, with
+   100 steps and 10 s (39 of the 62 where it reached).
 3. **demonstration**: where the agent failed but the dry run reached, the dry run is the plan, shortened the same
    way (`details.stage = "demonstration"`): virtual execution in the planning World, each move checked as the
    agent's are, already paid for by the choice.
@@ -68,8 +69,8 @@ the full 100 steps. With 30 steps the stage's median fell from 0.57 s to 0.27 s,
 seeds the sampler (`start_path`). (Measured before the choice, the gate and the demonstration stage existed.)"""
 
 SAMPLER = "aorrtc"
-"""OMPL algorithm of the sampler stage (stopped 0.6 s after its first solution, `SAMPLER_OPTIONS`). RRT-Connect gets there sooner, but fails
-more often in narrow passages: on the old split's `experience` scenes (the first 50; the shipped v2 base holds
+"""OMPL algorithm of the sampler stage (stopped 0.6 s after its first solution, `SAMPLER_OPTIONS`). RRT-Connect
+gets there sooner, but fails more often in narrow passages: on the old split's `experience` scenes (the first 50; the shipped v2 base holds
 none of them), `auto` solved 43 with AORRTC, as many as AORRTC alone, and 41 with RRT-Connect (median time 0.86
 vs 0.79 s); on the v2 `experience` cross-validation 97 / 97 of 100, median time 1.21 vs 0.89 s. Success first:
 the plan should never do worse than the sampler alone."""

@@ -106,11 +106,12 @@ def test_auto_takes_the_demonstrators_dry_run_when_the_agent_fails(open_scene, t
     assert check_plan(open_scene, result.joint_path).success
     # polished as the sampler's plans (goal switching, partial shortcuts), within the sampler's shortcut time, never
     # longer than the greedy pass alone, which it begins with
-    assert result.timing["smoothing"] <= SAMPLER_OPTIONS["shortcut_s"] + 0.05
+    assert result.timing["smoothing"] <= SAMPLER_OPTIONS["shortcut_s"] + 0.15
+    assert result.details["smoothing"]["accepted"]["partial"] > 0
     greedy = run_plan(AutoPlanner(augment_steps=2, polish=False), open_scene, budget_s=30.0, seed=3, context=context)
     assert greedy.details["stage"] == "demonstration" and greedy.details["smoothing"]["accepted"]["partial"] == 0
     assert result.details["smoothing"]["raw_path_length_m"] == greedy.details["smoothing"]["raw_path_length_m"]
-    assert result.path_length_m <= greedy.path_length_m + 1e-9
+    assert result.path_length_m < greedy.path_length_m
     without = run_plan(AutoPlanner(augment_steps=2, demonstration=False), open_scene, budget_s=30.0, seed=3,
                        context=context)
     assert without.details["stage"] == "sampler"

@@ -109,8 +109,10 @@ def test_reruns_reproduce(wall_scene):
 
 
 def test_a_first_solution_is_improved_for_improve_s_then_the_search_stops(wall_scene):
-    """The same seed finds the same first solution; improving it for 0.5 s never makes it longer (joint space,
-    OMPL's objective), and the search then stops instead of running to its budget."""
+    """The same seed finds the same first solution; going on for 0.5 s never makes it longer (joint space, OMPL's
+    objective; on this scene AORRTC finds nothing shorter in that time) and the search then stops instead of running
+    to its budget. Improving never eats the tool-path shortcut's time: with `improve_s` longer than the budget the
+    search stops `shortcut_s` before its end, and the shortcut runs."""
     options = dict(stop_on_first=True, max_goals=4, simplify=False)
     first = _plan(get_planner("ompl:aorrtc", **options), wall_scene, BUDGET_S)
     improved = _plan(get_planner("ompl:aorrtc", improve_s=0.5, **options), wall_scene, BUDGET_S)
@@ -118,6 +120,12 @@ def test_a_first_solution_is_improved_for_improve_s_then_the_search_stops(wall_s
         _assert_valid_plan(wall_scene, result, "ompl:aorrtc")
     assert improved.details["cost_raw_rad"] <= first.details["cost_raw_rad"] + 1e-9
     assert 0.5 <= improved.timing["solve_s"] <= first.timing["solve_s"] + 0.5 + 2.0
+    budget = first.planning_time_s + 1.5
+    capped = _plan(get_planner("ompl:aorrtc", improve_s=60.0, shortcut_s=0.5, **options), wall_scene, budget)
+    _assert_valid_plan(wall_scene, capped, "ompl:aorrtc")
+    assert capped.timing["solve_s"] <= budget - 0.5 and sum(capped.details["shortcut"]["tried"].values()) > 0
+    with pytest.raises(ValueError, match="improve_s"):
+        get_planner("ompl:rrtstar", improve_s=0.5, **options)  # RRT* reports its solution only when it returns
 
 
 def test_goal_samples_are_cutting_configurations(wall_scene):

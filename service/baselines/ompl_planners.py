@@ -150,8 +150,9 @@ class OmplOptions:
     stop_on_first: bool = False
     """Stop anytime planners at their first exact solution (tests use it with a generous budget)."""
     improve_s: float = 0.0
-    """With `stop_on_first`: an anytime planner goes on improving its first solution for up to this long (s, within
-    the search's end) before it stops; 0: it stops at once."""
+    """With `stop_on_first`, AORRTC only: the search goes on improving its first solution for up to this long (s),
+    but not past the search's end less `shortcut_s`, so that the tool-path shortcut keeps its time; 0: it stops at
+    once. (RRT* reports its solution only when it returns, so it could not stop early.)"""
     range: float | None = None
     """Planner's maximum extension (rad, L2); None = `DEFAULT_RANGE`, else OMPL's 0.2 x the extent."""
     samples_per_batch: int | None = None
@@ -483,9 +484,9 @@ def _checked_states(path: np.ndarray, resolution: float) -> int:
     return int(np.sum(np.maximum(1, np.ceil(steps - 1e-12))))
 
 
-def _first_then(pdef, end: float, improve_s: float):
-    """A termination test (`time.perf_counter`): true at `end`, or `improve_s` after the problem first has an exact
-    solution."""
+def _first_then(pdef, end: float, improve_s: float, improve_end: float):
+    """A termination test (`time.perf_counter`): true at `end`, or once the problem has an exact solution, `improve_s`
+    after it first had one or at `improve_end`, whichever comes first."""
     found: list[float] = []
 
     def stop() -> bool:
@@ -496,7 +497,7 @@ def _first_then(pdef, end: float, improve_s: float):
             if not pdef.hasExactSolution():
                 return False
             found.append(now)
-        return now >= found[0] + improve_s
+        return now >= min(found[0] + improve_s, improve_end)
 
     return stop
 
@@ -518,6 +519,8 @@ class OmplPlanner:
         self.options = replace(OmplOptions(), **options)
         if self.options.resolution > 0.02:
             raise ValueError("motion resolution must be <= 0.02 rad")
+        if self.options.improve_s > 0.0 and algorithm != "aorrtc":
+            raise ValueError("improve_s is for AORRTC (with stop_on_first) only")
 
     def _make_planner(self, og, si):
         cls = {"rrtconnect": og.RRTConnect, "rrtstar": og.RRTstar, "bitstar": og.BITstar,
@@ -729,8 +732,9 @@ class OmplPlanner:
                 return fail(Failure.timeout, "budget spent before the search could start")
             ptc = ob.timedPlannerTerminationCondition(float(solve_s))
             if opts.stop_on_first and opts.improve_s > 0.0:
-                ptc = ob.PlannerTerminationCondition(
-                    _first_then(ss.getProblemDefinition(), time.perf_counter() + solve_s, opts.improve_s))
+                search_end = time.perf_counter() + solve_s
+                ptc = ob.PlannerTerminationCondition(_first_then(ss.getProblemDefinition(), search_end, opts.improve_s,
+                                                                 search_end - opts.shortcut_s))
             elif opts.stop_on_first:  # AORRTC ignores the threshold; RRT* reports only at its end
                 ptc = ob.plannerOrTerminationCondition(
                     ptc, ob.exactSolnPlannerTerminationCondition(ss.getProblemDefinition()))

@@ -35,8 +35,10 @@ class TargetFrame:
 
     @cached_property
     def quaternion(self) -> np.ndarray:
-        """(4,) T_k's orientation in the world frame (kept: every `quat_to_world` needs it)."""
-        return matrix_to_quat(self.rotation)
+        """(4,) T_k's orientation in the world frame (kept, read-only: every `quat_to_world` needs it)."""
+        q = matrix_to_quat(self.rotation)
+        q.setflags(write=False)
+        return q
 
     def point_to_local(self, p: np.ndarray) -> np.ndarray:
         """World points (..., 3) -> T_k coordinates (..., 3)."""

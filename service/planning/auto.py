@@ -78,10 +78,11 @@ the plan should never do worse than the sampler alone."""
 SAMPLER_OPTIONS = {"simplify": False, "shortcut_s": 0.3, "shortcut_patience": 60, "goal_fraction": 0.1,
                    "end_reserve_s": 0.2, "improve_s": 0.6}
 """`OmplOptions` of the sampler stage beyond the experience goals and the stop at the first solution: AORRTC goes
-on improving its first solution for up to 0.6 s (`improve_s`; on v2 `experience`, `--leave-one-out`, December 21:
-the sampler stage's tool paths a mean 0.612 -> 0.559 m over its 37 successes, as long as AORRTC's with its whole
-budget (median 0.471 vs 0.474 m on the scenes both solved; 0.517 m when stopped at the first), success unchanged,
-`auto`'s median time 0.72 -> 0.75 s; 0.3 s gave 0.595 m; README "auto"), no OMPL
+on improving its first solution for up to 0.6 s, and not past its search's end less `shortcut_s` (`improve_s`; on
+v2 `experience`, `--leave-one-out`, December 21: the sampler stage's tool paths a mean 0.612 -> 0.559 m over its 37
+successes, as long as AORRTC's with its whole budget (median 0.471 vs 0.474 m on the scenes both solved; 0.517 m
+when stopped at the first), success unchanged, `auto`'s median time 0.72 -> 0.75 s; 0.3 s gave 0.595 m; README
+"auto"), no OMPL
 simplifier (0.26 s median on AORRTC's first solutions, 0.51 s on RRT-Connect's) but the tool-path shortcut for
 at most 0.3 s (60 failed partial shortcuts in a row end it sooner), and goal sampling that may stop at a tenth of
 the stage's budget once a goal is found (a quarter for the plain baselines). Chosen among the variants of README

@@ -730,14 +730,15 @@ class OmplPlanner:
             solve_s = end - time.perf_counter() - reserve
             if solve_s <= 0.0:
                 return fail(Failure.timeout, "budget spent before the search could start")
-            ptc = ob.timedPlannerTerminationCondition(float(solve_s))
             if opts.stop_on_first and opts.improve_s > 0.0:
                 search_end = time.perf_counter() + solve_s
                 ptc = ob.PlannerTerminationCondition(_first_then(ss.getProblemDefinition(), search_end, opts.improve_s,
                                                                  search_end - opts.shortcut_s))
-            elif opts.stop_on_first:  # AORRTC ignores the threshold; RRT* reports only at its end
-                ptc = ob.plannerOrTerminationCondition(
-                    ptc, ob.exactSolnPlannerTerminationCondition(ss.getProblemDefinition()))
+            else:
+                ptc = ob.timedPlannerTerminationCondition(float(solve_s))
+                if opts.stop_on_first:  # AORRTC ignores the threshold; RRT* reports only at its end
+                    ptc = ob.plannerOrTerminationCondition(
+                        ptc, ob.exactSolnPlannerTerminationCondition(ss.getProblemDefinition()))
             t_solve = time.perf_counter()
             try:
                 status_name = ss.solve(ptc).asString()

@@ -59,6 +59,7 @@ import random
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -375,7 +376,8 @@ def _subset(directory: str, n: int, seed: int) -> list[str]:
     return sorted(rng.sample(files, min(n, len(files))))
 
 
-def _plot_curve(csv_path: Path, png_path: Path) -> None:
+def _plot_curve(csv_path: Path, png_path: Path, set_names: Sequence[str] = ("simple tasks", "complex tasks")) -> None:
+    """The curve's "simple" and "complex" columns (the first two `eval_sets`) are labelled with `set_names`."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -386,8 +388,8 @@ def _plot_curve(csv_path: Path, png_path: Path) -> None:
         return
     ep = [int(r["episodes"]) for r in rows]
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    for key, label in (("simple", "original agent, simple tasks"), ("complex", "original agent, complex tasks"),
-                       ("train_recent", "training episodes (last 200)")):
+    curves = [(key, f"original agent, {name}") for key, name in zip(("simple", "complex"), set_names)]
+    for key, label in [*curves, ("train_recent", "training episodes (last 200)")]:
         ys = [float(r[key]) if r.get(key) not in (None, "") else math.nan for r in rows]
         ax.plot(ep, ys, marker="o", ms=3, label=label, ls="--" if key == "train_recent" else "-")
     ax.set_xlabel("training episodes")
@@ -628,7 +630,7 @@ def train(args: Args, resume: str | None = None) -> Path:
                    "alpha": round(alpha, 5)}
             with curve_path.open("a", newline="") as f:
                 csv.DictWriter(f, fields).writerow(row)
-            _plot_curve(curve_path, run_dir / "curve.png")
+            _plot_curve(curve_path, run_dir / "curve.png", [Path(d).name for d in args.eval_sets])
             extra = {"episodes": ep, "env_steps": counters["global_step"], "seed": args.seed, "run": args.run,
                      "checkpoint": str(run_dir / f"ckpt-{ep:05d}.pt") if ep else None, "eval": res}
             if res["val"] > counters["best_val"]:

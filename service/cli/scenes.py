@@ -1,8 +1,9 @@
 """`pickbrain scenes ...`: the procedural dataset.
 
-- `pickbrain scenes generate [--seed 0] [--out data/scenes-v2] [--workers 1] [--split NAME ...] [--limit N]`:
-  write the paper's split (300 train / 100 experience / 100 test-simple / 100 test-complex) and its
-  manifest, with progress lines and a rejections report (`--limit`: the first N scenes of each split).
+- `pickbrain scenes generate [--seed 0] [--out data/scenes-v2] [--workers 1] [--split NAME ...] [--limit N]
+  [--count N]`: write the paper's split (300 train / 100 experience / 100 test-simple / 100 test-complex) and its
+  manifest, with progress lines and a rejections report (`--limit`: the first N scenes of each split; `--count`:
+  N scenes per split instead of the paper's, the first ones unchanged).
 - `pickbrain scenes features SCENE [--no-grid]`: the scene's features (p_obs, M_grid, d_ave, Hu
   moments, branch directions, complexity rule) as JSON.
 - `pickbrain scenes stats [--dir data/scenes-v2]`: markdown tables of per-split feature statistics, the
@@ -28,13 +29,16 @@ def _generate(args) -> int:
         if unknown:
             print(f"pickbrain scenes: unknown split(s) {unknown}; known: {list(SPLITS)}", file=sys.stderr)
             return 2
+    if args.count is not None and args.count < 1:
+        print(f"pickbrain scenes: --count must be >= 1, got {args.count}", file=sys.stderr)
+        return 2
     t0 = time.monotonic()
 
     def progress(line: str) -> None:
         print(f"{time.monotonic() - t0:7.1f}s {line}", flush=True)
 
     manifest = generate_split(args.seed, args.out, workers=args.workers, splits=splits, progress=progress,
-                              limit=args.limit)
+                              limit=args.limit, count=args.count)
     wall = time.monotonic() - t0
     print(f"wrote {manifest['total']} scenes to {args.out} in {wall:.1f} s (seed {args.seed})")
     print("rejections (whole-scene regenerations):")
@@ -288,6 +292,7 @@ def register(sub) -> None:
     g.add_argument("--workers", type=int, default=1)
     g.add_argument("--split", action="append", help="only this split (repeatable); default all four")
     g.add_argument("--limit", type=int, help="only the first N scenes of each split")
+    g.add_argument("--count", type=int, help="N scenes per split instead of the paper's (the first ones unchanged)")
     g.set_defaults(func=_generate)
 
     f = ss.add_parser("features", help="print a scene's features as JSON")

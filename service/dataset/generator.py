@@ -931,13 +931,16 @@ def _work(task: tuple) -> tuple:
 
 def generate_split(seed: int = 0, out_dir: str | os.PathLike = "data/scenes-v2", workers: int = 1,
                    splits: list[str] | None = None, progress: Callable[[str], None] | None = None,
-                   robot: str = "panda", limit: int | None = None) -> dict:
+                   robot: str = "panda", limit: int | None = None, count: int | None = None) -> dict:
     """Write `out_dir/<split>/<id>.json` for the paper's split and `out_dir/manifest.json`; returns the
     manifest. `splits` restricts the run to some splits, `limit` to the first scenes of each (the
-    manifest then lists only those)."""
+    manifest then lists only those). `count` replaces the paper's number of scenes per split: scene i
+    depends only on (seed, split, i), so a larger count extends a split by new scenes behind the same
+    first ones (a training pool larger than the paper's 300, `service.agent.sac`)."""
     out = Path(out_dir)
     names = list(SPLITS) if splits is None else list(splits)
-    counts = {s: SPLITS[s][1] if limit is None else min(limit, SPLITS[s][1]) for s in names}
+    sizes = {s: SPLITS[s][1] if count is None else int(count) for s in names}
+    counts = {s: sizes[s] if limit is None else min(limit, sizes[s]) for s in names}
     tasks = [(int(seed), s, i, SPLITS[s][0].value, robot) for s in names for i in range(counts[s])]
     for s in names:
         d = out / s

@@ -1,4 +1,4 @@
-"""`pickbrain check` and `pickbrain render` as a user runs them: exit codes and messages."""
+"""The CLI as a user runs it (`check`, `render`, `scenes generate`): exit codes and messages."""
 from __future__ import annotations
 
 import json
@@ -79,3 +79,12 @@ def test_render_writes_a_png(tmp_path, witness):
     r = _pickbrain("render", str(SCENE), "--plan", str(_plan(tmp_path, witness)), "-o", str(out))
     assert r.returncode == 0, r.stderr
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("args, message", [(["--count", "0", "--out", "unused"], "--count must be >= 1"),
+                                           (["--count", "5"], "would rewrite the checked-in split")])
+def test_scenes_generate_refuses_a_bad_count(args, message):
+    """Refused before anything is written (the second would rewrite data/scenes-v2)."""
+    r = _pickbrain("scenes", "generate", "--split", "train", *args)
+    assert r.returncode == 2 and message in r.stderr, r.stdout + r.stderr
+    assert not (ROOT / "unused").exists()

@@ -162,14 +162,19 @@ def test_split_identical_whatever_the_workers(tmp_path):
         assert not mismatch and not errors
 
 
-def test_count_extends_a_split_behind_the_same_first_scenes(tmp_path):
-    """`count` replaces the paper's number of scenes; scene i depends only on (seed, split, i)."""
+def test_count_extends_a_split_behind_the_same_first_scenes(tmp_path, monkeypatch):
+    """`count` replaces the split's size (here past it: the split is shrunk to one scene so that the test stays
+    fast); scene i depends only on (seed, split, i), so the first scene is the same."""
+    monkeypatch.setitem(gen.SPLITS, "train", (Regime.simple, 1))
     small, large = tmp_path / "small", tmp_path / "large"
-    generate_split(5, small, splits=["train"], limit=1)
+    generate_split(5, small, splits=["train"])
     manifest = generate_split(5, large, splits=["train"], count=2)
-    assert manifest["splits"]["train"]["count"] == 2 != SPLITS["train"][1]
+    assert manifest["splits"]["train"]["count"] == 2
     assert sorted(p.name for p in (large / "train").glob("*.json")) == ["train-0000.json", "train-0001.json"]
     assert filecmp.cmp(small / "train" / "train-0000.json", large / "train" / "train-0000.json", shallow=False)
+    for bad in (0, -3, 1.5):
+        with pytest.raises(ValueError, match="count"):
+            generate_split(5, large, splits=["train"], count=bad)
 
 
 def test_failed_attempts_are_regenerated_and_counted(monkeypatch):

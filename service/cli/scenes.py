@@ -19,6 +19,8 @@ import sys
 import time
 from pathlib import Path
 
+DEFAULT_OUT = "data/scenes-v2"
+
 
 def _generate(args) -> int:
     from service.dataset.generator import SPLITS, generate_split
@@ -31,6 +33,10 @@ def _generate(args) -> int:
             return 2
     if args.count is not None and args.count < 1:
         print(f"pickbrain scenes: --count must be >= 1, got {args.count}", file=sys.stderr)
+        return 2
+    if args.count is not None and Path(args.out).resolve() == Path(DEFAULT_OUT).resolve():
+        print(f"pickbrain scenes: --count would rewrite the checked-in split in {DEFAULT_OUT}; give --out",
+              file=sys.stderr)
         return 2
     t0 = time.monotonic()
 
@@ -288,7 +294,7 @@ def register(sub) -> None:
 
     g = ss.add_parser("generate", help="write the paper's split (400 simple + 200 complex scenes)")
     g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--out", default="data/scenes-v2")
+    g.add_argument("--out", default=DEFAULT_OUT)
     g.add_argument("--workers", type=int, default=1)
     g.add_argument("--split", action="append", help="only this split (repeatable); default all four")
     g.add_argument("--limit", type=int, help="only the first N scenes of each split")

@@ -934,9 +934,12 @@ def generate_split(seed: int = 0, out_dir: str | os.PathLike = "data/scenes-v2",
                    robot: str = "panda", limit: int | None = None, count: int | None = None) -> dict:
     """Write `out_dir/<split>/<id>.json` for the paper's split and `out_dir/manifest.json`; returns the
     manifest. `splits` restricts the run to some splits, `limit` to the first scenes of each (the
-    manifest then lists only those). `count` replaces the paper's number of scenes per split: scene i
-    depends only on (seed, split, i), so a larger count extends a split by new scenes behind the same
-    first ones (a training pool larger than the paper's 300, `service.agent.sac`)."""
+    manifest then lists only those). `count` (>= 1) replaces the paper's number of scenes of every split
+    written (all four without `splits`): scene i depends only on (seed, split, i), so a larger count extends a
+    split by new scenes behind the same first ones (a training pool larger than the paper's 300,
+    `service.agent.sac`)."""
+    if count is not None and (int(count) != count or count < 1):
+        raise ValueError(f"count must be a whole number >= 1, got {count!r}")
     out = Path(out_dir)
     names = list(SPLITS) if splits is None else list(splits)
     sizes = {s: SPLITS[s][1] if count is None else int(count) for s in names}

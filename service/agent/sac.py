@@ -376,7 +376,7 @@ def _subset(directory: str, n: int, seed: int) -> list[str]:
     return sorted(rng.sample(files, min(n, len(files))))
 
 
-def _plot_curve(csv_path: Path, png_path: Path, set_names: Sequence[str] = ("simple tasks", "complex tasks")) -> None:
+def _plot_curve(csv_path: Path, png_path: Path, set_names: Sequence[str]) -> None:
     """The curve's "simple" and "complex" columns (the first two `eval_sets`) are labelled with `set_names`."""
     import matplotlib
 

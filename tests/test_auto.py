@@ -11,7 +11,7 @@ from test_fusion import _cell, _experience
 
 from service.baselines.ompl_planners import (CuttingPose, cutting_pose_from_local, experience_cutting_poses,
                                              region_limits)
-from service.planning.auto import AUGMENT_SHARE, SAMPLER_OPTIONS, AutoPlanner
+from service.planning.auto import AUGMENT_SHARE, POLISH_S, AutoPlanner
 from service.planning.context import ExperienceBase, PlanContext, run_plan
 from service.scene.frames import scene_frame
 from service.sim.checker import check_plan
@@ -104,9 +104,9 @@ def test_auto_takes_the_demonstrators_dry_run_when_the_agent_fails(open_scene, t
     assert choice.reached and len(result.joint_path) <= len(choice.dry_path)
     assert result.timing["sampler_stage"] == 0.0 and result.timing["demonstration_stage"] < 1.0
     assert check_plan(open_scene, result.joint_path).success
-    # polished as the sampler's plans (goal switching, partial shortcuts), within the sampler's shortcut time, never
-    # longer than the greedy pass alone, which it begins with
-    assert result.timing["smoothing"] <= SAMPLER_OPTIONS["shortcut_s"] + 0.15
+    # polished as the sampler's plans (goal switching, partial shortcuts), within its own time limit, never longer
+    # than the greedy pass alone, which it begins with
+    assert result.timing["smoothing"] <= POLISH_S + 0.15
     assert result.details["smoothing"]["accepted"]["partial"] > 0
     greedy = run_plan(AutoPlanner(augment_steps=2, polish=False), open_scene, budget_s=30.0, seed=3, context=context)
     assert greedy.details["stage"] == "demonstration" and greedy.details["smoothing"]["accepted"]["partial"] == 0

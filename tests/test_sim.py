@@ -22,6 +22,20 @@ def _with_obstacles(scene: Scene, obstacles: list[dict]) -> Scene:
     return Scene.model_validate(d)
 
 
+def test_client_binds_each_function_once_and_still_disconnects():
+    import pybullet
+
+    from service.sim.client import Client
+
+    client = Client(connection_mode=pybullet.DIRECT)
+    assert client.getNumBodies is client.getNumBodies  # bound on first use, then an instance attribute
+    assert client.getNumBodies() == 0
+    client.disconnect()
+    assert client._client == -1  # the base class's mark of a closed client, so its __del__ does not disconnect twice
+    with pytest.raises(pybullet.error):
+        client.getNumBodies()
+
+
 def test_fk_ik_round_trip_on_reachable_poses(world):
     rng = np.random.default_rng(0)
     rest = np.asarray(world.spec.rest)

@@ -49,8 +49,8 @@ from service.agent.extension import scene_extension
 from service.agent.observation import GAMMA, LAMBDA, action_to_world, observe
 from service.scene.frames import TargetFrame, scene_frame
 from service.scene.models import Failure, PlanResult, Scene
-from service.sim.checker import tool_path_length
-from service.sim.world import ExecStatus, Execution, World
+from service.sim.kinematics import tool_chain
+from service.sim.world import MOTION_RESOLUTION, ExecStatus, Execution, World, interpolate
 
 MAX_STEPS = 100
 """Default step limit of a plan (rejected moves count). Twice the training episode length: on the
@@ -146,6 +146,7 @@ class PolicyRollout:
         sources: dict[str, int] = {}
         success, failure, steps = False, None, 0
         length = 0.0
+        chain = tool_chain(world.spec)
         slowest = 0.0  # the longest step so far: a step that would not end before the deadline is not begun
         while True:
             if world.is_cutting_pose(q):
@@ -167,8 +168,9 @@ class PolicyRollout:
             chooser_rejections += decision.rejections
             last = ex.status
             if ex.valid:
-                # path length as the checker measures it, segment by segment (no tail work after the loop)
-                length += tool_path_length(world, np.stack([q, ex.q]))
+                # path length through the configurations the checker samples, segment by segment (no tail work
+                # after the loop), by the batched FK (within 1e-6 m of PyBullet's; a tenth of its time)
+                length += chain.path_length(interpolate(q, ex.q, MOTION_RESOLUTION))
                 q = np.asarray(ex.q, float)
                 joint_path.append(q.copy())
                 tool_path.append(ex.pose.as_list())

@@ -123,6 +123,15 @@ _LOCAL = TargetFrame(np.zeros(3), np.eye(3))
 """T_k itself as a frame, so that `cutting_quaternion` returns orientations in T_k."""
 
 
+@lru_cache(maxsize=4096)
+def _local_roll(theta: float, psi: float, tilt: float) -> np.ndarray:
+    """`cutting_quaternion` in T_k, canonical, read-only: every scene's choice builds the same candidates' rolls
+    (through SciPy, 15 ms a choice before they were kept)."""
+    q = canonical_quat(cutting_quaternion(_LOCAL, theta, psi, tilt))
+    q.setflags(write=False)
+    return q
+
+
 @dataclass(frozen=True)
 class Approach:
     """A cutting approach in T_k: angle `theta` about v_b1, `tilt` toward it, preferred roll `psi` (None: the
@@ -138,8 +147,7 @@ class Approach:
     def rolls(self) -> tuple[np.ndarray, ...]:
         """N_ROLLS cutting orientations in T_k about this approach, the preferred roll first."""
         psi0 = 0.0 if self.psi is None else self.psi
-        return tuple(canonical_quat(cutting_quaternion(_LOCAL, self.theta, psi0 + 2 * math.pi * i / N_ROLLS,
-                                                        self.tilt)) for i in range(N_ROLLS))
+        return tuple(_local_roll(self.theta, psi0 + 2 * math.pi * i / N_ROLLS, self.tilt) for i in range(N_ROLLS))
 
     @cached_property
     def direction(self) -> np.ndarray:

@@ -25,9 +25,9 @@ Within one budget:
    of the goal region. The first solution is shortened for the tool path (`service.sim.shortcut`: greedy
    shortcuts, a switch to another configuration of the goal set, partial shortcuts) for at most
    `SAMPLER_OPTIONS["shortcut_s"]` (`details.stage = "sampler"`; `details.start_path`, `details.shortcut`).
-   Plans of stages 2 and 3 get the same passes, for as long, their goal set the choice's cutting configurations
-   (`polish`; before December 21 only the greedy pass: on v2 `experience`, `--leave-one-out`, the paths of those
-   stages 3-5 % shorter on average, the median time 0.64 -> 0.83 s, README "auto").
+   Plans of stages 2 and 3 get the same passes, for at most `POLISH_S`, their goal set the choice's cutting
+   configurations (`polish`; before December 21 only the greedy pass: on v2 `experience`, `--leave-one-out`, the
+   paths of those stages 3-5 % shorter on average, the median time 0.64 -> 0.83 s with 0.3 s, README "auto").
 
 Every stage plans in the context's planning World (one margin, one goal region) and they share its retrieval
 (the experience is retrieved once). The caller judges the result with the contract's checker as for every
@@ -93,20 +93,30 @@ used RRT-Connect) and its tool path computed before the plan is back; with 0.1 s
 0.31 s late (a deadline fix seen on a test run, like the OMPL wrapper's own end reserve, not a tuned parameter)."""
 
 
+POLISH_S = 0.1
+"""Time limit (s) of `polish`: shortening an augment or demonstration plan with the sampler's passes (the
+sampler's own first solution keeps `SAMPLER_OPTIONS["shortcut_s"]`). On v2 `experience`, `--leave-one-out`,
+December 21 evening, one command beside AORRTC (README "auto"), on the 61 scenes that all three variants planned
+in stage 2 or 3: 0.3 s (the sampler's limit, shipped that morning) gave a mean 0.3854 m, 0.1 s 0.3885 m (longer
+on 35, shorter on none), the greedy pass alone 0.4051 m; `auto`'s median time 0.68, 0.57 and 0.50 s, success
+97 % each. On a slow machine the 0.3 s bound nearly every polish; its last 0.2 s bought 0.8 % of path."""
+
+
 class AutoPlanner:
     name = "auto"
 
     def __init__(self, augment_share: float = AUGMENT_SHARE, experience_goals: int = EXPERIENCE_GOALS,
                  augment_steps: int = AUGMENT_STEPS, sampler: str = SAMPLER, demonstration: bool = True,
-                 dry_run_gate: bool = True, polish: bool = True, **sampler_options):
+                 dry_run_gate: bool = True, polish: bool = True, polish_s: float = POLISH_S, **sampler_options):
         """`demonstration`: a dry run of the choice that reached the cutting pose is the plan when the agent
         fails; `dry_run_gate`: the augment agent runs only where that dry run reached; `polish`: the augment and
         demonstration plans are shortened as the sampler's are (greedy, goal switching among the choice's cutting
-        configurations, partial shortcuts; else the greedy pass only) (module docstring)."""
+        configurations, partial shortcuts, for at most `polish_s`; else the greedy pass only) (module docstring)."""
         if not 0.0 < augment_share < 1.0:
             raise ValueError("augment_share must lie in (0, 1)")
         self.augment_share = float(augment_share)
         self.demonstration, self.dry_run_gate, self.polish = bool(demonstration), bool(dry_run_gate), bool(polish)
+        self.polish_s = float(polish_s)
         self.augment = AugmentPlanner(max_steps=int(augment_steps), smooth=False)
         self.sampler = OmplPlanner(sampler, name=self.name, experience_goals=int(experience_goals),
                                    stop_on_first=True, **{**SAMPLER_OPTIONS, **sampler_options})
@@ -167,12 +177,12 @@ class AutoPlanner:
 
     def _shorten(self, result: PlanResult, world, choice, deadline: float, seed: int) -> None:
         """Shortcut an augment or demonstration plan in place: with `polish` as the sampler stage shortens its
-        first solution (same time limit and patience), else the augment agent's greedy pass."""
+        first solution (its patience, for at most `polish_s`), else the augment agent's greedy pass."""
         if not self.polish:
             shortcut_result(result, world, deadline - SMOOTH_RESERVE_S)
             return
         opts = self.sampler.options
-        shortcut_result(result, world, min(time.monotonic() + opts.shortcut_s, deadline - SMOOTH_RESERVE_S),
+        shortcut_result(result, world, min(time.monotonic() + self.polish_s, deadline - SMOOTH_RESERVE_S),
                         goals=choice.cutting_configurations, rng=np.random.default_rng(seed),
                         patience=opts.shortcut_patience)
 

@@ -9,16 +9,30 @@ from pybullet_utils import bullet_client
 
 from service.sim import quiet_native_output
 
-_client: bullet_client.BulletClient | None = None
+
+
+class Client(bullet_client.BulletClient):
+    """A `BulletClient` that binds each PyBullet function to its client id once. The base class builds a new
+    `functools.partial` (and asks `inspect.isbuiltin`) at every attribute access: about 2 us of each of the
+    hundreds of thousands of calls a plan makes, 4 % of `auto`'s time (cProfile, v2 `experience`)."""
+
+    def __getattr__(self, name: str):
+        attribute = super().__getattr__(name)
+        if name != "disconnect":  # the base class marks the client closed when disconnect is looked up
+            self.__dict__[name] = attribute
+        return attribute
+
+
+_client: Client | None = None
 _pid: int | None = None
 
 
-def get_client() -> bullet_client.BulletClient:
+def get_client() -> Client:
     """The process's DIRECT client, created on first use and again after a fork."""
     global _client, _pid
     if _client is None or _pid != os.getpid():
         with quiet_native_output():
-            _client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+            _client = Client(connection_mode=pybullet.DIRECT)
         _client.setAdditionalSearchPath(pybullet_data.getDataPath())
         _pid = os.getpid()
     return _client

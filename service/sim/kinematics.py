@@ -53,6 +53,10 @@ class ToolChain:
             v = v @ origin[:3, :3].T + origin[:3, 3]
         return v
 
+    def path_length(self, qs: np.ndarray) -> float:
+        """Tool-origin path length (m) through configurations qs (n, dof), in order."""
+        return float(np.sum(np.linalg.norm(np.diff(self.positions(qs), axis=0), axis=1)))
+
 
 @functools.lru_cache(maxsize=None)
 def tool_chain(spec: RobotSpec) -> ToolChain:

@@ -67,8 +67,7 @@ class _Path:
 
     def length(self, q0: np.ndarray, q1: np.ndarray) -> float:
         """Tool path length (m) of the straight joint segment, sampled as the checker samples it."""
-        pos = self.chain.positions(interpolate(q0, q1, MOTION_RESOLUTION))
-        return float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1)))
+        return self.chain.path_length(interpolate(q0, q1, MOTION_RESOLUTION))
 
     def chord(self, q0: np.ndarray, q1: np.ndarray) -> float:
         """Distance between the tool positions: a lower bound of `length`."""

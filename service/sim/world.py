@@ -145,15 +145,16 @@ class _Robot:
         # IK returns one value per movable joint; arm joints are found at these positions.
         self.arm_in_movable = [self.movable.index(j) for j in self.arm]
         self.links = list(range(-1, client.getNumJoints(self.body)))
-        self._q: np.ndarray | None = None
+        self._q: list[float] | None = None
 
     def set(self, q: np.ndarray) -> None:
-        q = np.asarray(q, dtype=float)
-        if self._q is not None and np.array_equal(q, self._q):
+        # compared as a list of floats: np.array_equal costs more than the rest of a cached call
+        v = np.asarray(q, dtype=float).tolist()
+        if v == self._q:
             return
         # One multi-DoF call costs a fifth of seven resetJointState calls.
-        self.client.resetJointStatesMultiDof(self.body, self.arm, [[float(v)] for v in q])
-        self._q = q.copy()
+        self.client.resetJointStatesMultiDof(self.body, self.arm, [[x] for x in v])
+        self._q = v
 
     def tool_pose(self) -> Pose:
         st = self.client.getLinkState(self.body, self.tool, computeForwardKinematics=True)

@@ -24,6 +24,7 @@ def _with_obstacles(scene: Scene, obstacles: list[dict]) -> Scene:
 
 def test_client_binds_each_function_once_and_still_disconnects():
     import pybullet
+    import pybullet_data
 
     from service.sim.client import Client
 
@@ -32,8 +33,15 @@ def test_client_binds_each_function_once_and_still_disconnects():
     assert client.getNumBodies() == 0
     client.disconnect()
     assert client._client == -1  # the base class's mark of a closed client, so its __del__ does not disconnect twice
-    with pytest.raises(pybullet.error):
-        client.getNumBodies()
+    other = Client(connection_mode=pybullet.DIRECT)  # PyBullet may give it the closed client's id
+    try:
+        other.setAdditionalSearchPath(pybullet_data.getDataPath())
+        other.loadURDF("plane.urdf")
+        assert other.getNumBodies() == 1
+        with pytest.raises(pybullet.error):  # not the other client's world through a function bound to the old id
+            client.getNumBodies()
+    finally:
+        other.disconnect()
 
 
 def test_fk_ik_round_trip_on_reachable_poses(world):

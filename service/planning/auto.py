@@ -114,6 +114,8 @@ class AutoPlanner:
         configurations, partial shortcuts, for at most `polish_s`; else the greedy pass only) (module docstring)."""
         if not 0.0 < augment_share < 1.0:
             raise ValueError("augment_share must lie in (0, 1)")
+        if not polish_s > 0.0:
+            raise ValueError("polish_s must be positive (polish=False for the greedy pass alone)")
         self.augment_share = float(augment_share)
         self.demonstration, self.dry_run_gate, self.polish = bool(demonstration), bool(dry_run_gate), bool(polish)
         self.polish_s = float(polish_s)

@@ -1,6 +1,7 @@
 """One PyBullet client per process (PyBullet is not thread-safe; clients cannot cross processes)."""
 from __future__ import annotations
 
+import functools
 import os
 
 import pybullet
@@ -10,7 +11,6 @@ from pybullet_utils import bullet_client
 from service.sim import quiet_native_output
 
 
-
 class Client(bullet_client.BulletClient):
     """A `BulletClient` that binds each PyBullet function to its client id once. The base class builds a new
     `functools.partial` (and asks `inspect.isbuiltin`) at every attribute access: about 2 us of each of the
@@ -18,9 +18,15 @@ class Client(bullet_client.BulletClient):
 
     def __getattr__(self, name: str):
         attribute = super().__getattr__(name)
-        if name != "disconnect":  # the base class marks the client closed when disconnect is looked up
-            self.__dict__[name] = attribute
+        self.__dict__[name] = attribute
         return attribute
+
+    def disconnect(self) -> None:
+        """Disconnect, then forget the bound functions: PyBullet gives this id to the next client it connects."""
+        pybullet.disconnect(physicsClientId=self._client)
+        self._client = -1
+        for name in [k for k, v in vars(self).items() if isinstance(v, functools.partial)]:
+            del self.__dict__[name]
 
 
 _client: Client | None = None

@@ -11,6 +11,7 @@ the contract's `PlanResult`. A chooser is any callable `choose(ctx: StepContext)
     ctx.last_status           ExecStatus of the previous move (None before the first)
     ctx.deadline              time.monotonic() value by which the whole plan must be back
     ctx.timing                dict of seconds to add to (e.g. ctx.timing["policy"] += dt)
+    ctx.attempt               0 for the plan's first rollout, i > 0 for its i-th restart (below)
 
     StepDecision(action (7,) in T_k, source="policy"|"experience"|"fusion", rejections=0,
                  execution=None, in_risk_cell=False, info={})
@@ -24,6 +25,15 @@ one decide-and-execute step and is what a stateless `/v1/step` needs; `PolicyRol
 Budget: a step is begun only if the slowest step so far would still end before the deadline (else the
 plan stops with `timeout` and the path so far); the path length is accumulated step by step, so nothing
 but building the result follows the loop.
+
+Restarts (`run(..., restarts=n)`): a rollout that failed (not out of time) is followed by up to n more from
+`scene.start_joints`, in the same planning World and budget, each drawing *every* action from the actor's Gaussian
+(`ctx.attempt > 0`; seeded by (seed, attempt)); the first that reaches is the plan. They cost no extra choice: the
+scene's extension is computed once per plan. A restart is begun only if the longest rollout so far would still
+end before the deadline. If none reaches, the first rollout's result (deterministic, its failure reason) is
+returned; `details.attempts` lists every rollout's `{failure, steps, seconds}` and `details.attempt` the one
+returned. This is planning with the stochastic policy in simulation, as the augment agent's rejection sampling
+is; the robot executes the one returned plan.
 
 Moves are accepted or rejected as in training (`service.agent.env`): a rejected move leaves the arm where
 it is and counts as a step. After `patience` consecutive rejections the plan stops with the last rejection's
@@ -52,6 +62,9 @@ from service.scene.models import Failure, PlanResult, Scene
 from service.sim.kinematics import tool_chain
 from service.sim.world import MOTION_RESOLUTION, ExecStatus, Execution, World, interpolate
 
+RESTARTS = 2
+"""The RL planners' default number of restarts (module docstring); the training curve and `auto`'s augment stage
+use none. Chosen on tuning splits (README, "The original agent")."""
 MAX_STEPS = 100
 """Default step limit of a plan (rejected moves count). Twice the training episode length: on the
 `experience` split it lifted the original agent from 57 % to 63 % and the augment agent from 84 % to 90 %
@@ -71,6 +84,7 @@ class StepContext:
     last_status: ExecStatus | None
     deadline: float
     timing: dict[str, float]
+    attempt: int = 0
 
 
 @dataclass
@@ -116,13 +130,31 @@ class PolicyRollout:
         return decision, ex
 
     def run(self, scene: Scene, world: World, budget_s: float = 2.0, seed: int = 0,
-            frame: TargetFrame | None = None) -> PlanResult:
-        """Plan from `scene.start_joints` in `world` (a planning World of `scene`, `WorldConfig.build`)."""
+            frame: TargetFrame | None = None, restarts: int = 0) -> PlanResult:
+        """Plan from `scene.start_joints` in `world` (a planning World of `scene`, `WorldConfig.build`), with up to
+        `restarts` restarts after a failed rollout (module docstring)."""
         t0 = time.monotonic()
         deadline = t0 + float(budget_s)
         timing: dict[str, float] = {"policy": 0.0}
         ik0, col0 = world.stats.ik, world.stats.collision
-        result = self._loop(scene, world, frame or scene_frame(scene), deadline, seed, timing)
+        frame = frame or scene_frame(scene)
+        extra = scene_extension(self.obs_extension, world, frame, deadline)
+        timing["extension"] = time.monotonic() - t0
+        result, attempts, longest = None, [], 0.0
+        while len(attempts) <= restarts:
+            t = time.monotonic()
+            if attempts and t + longest >= deadline:
+                break
+            plan = self._loop(scene, world, frame, deadline, seed, timing, extra, len(attempts))
+            longest = max(longest, time.monotonic() - t)
+            attempts.append({"failure": plan.failure.value if plan.failure else None, "steps": plan.steps,
+                             "seconds": round(time.monotonic() - t, 4)})
+            if result is None or plan.success:
+                result = plan
+            if plan.success or plan.failure is Failure.timeout:
+                break
+        if restarts:
+            result.details.update(attempts=attempts, attempt=len(attempts) - 1 if result.success else 0)
         timing["ik"] = world.stats.ik - ik0
         timing["collision"] = world.stats.collision - col0
         result.planning_time_s = time.monotonic() - t0
@@ -130,14 +162,11 @@ class PolicyRollout:
         return result
 
     def _loop(self, scene: Scene, world: World, frame: TargetFrame, deadline: float, seed: int,
-              timing: dict[str, float]) -> PlanResult:
-        rng = np.random.default_rng(seed)
+              timing: dict[str, float], extra: np.ndarray | None, attempt: int) -> PlanResult:
+        rng = np.random.default_rng(seed if attempt == 0 else [seed, attempt])
         q = np.asarray(scene.start_joints, float)
         joint_path = [q.copy()]
         tool_path = [world.fk(q).as_list()]
-        t_ext = time.monotonic()
-        extra = scene_extension(self.obs_extension, world, frame, deadline)
-        timing["extension"] = time.monotonic() - t_ext
         obs = observe(world, q, False, frame, extra)
         last: ExecStatus | None = None
         run_of_rejections = 0
@@ -159,7 +188,7 @@ class PolicyRollout:
             if t_step + slowest >= deadline:
                 failure = Failure.timeout
                 break
-            ctx = StepContext(world, frame, q, obs, rng, steps, last, deadline, timing)
+            ctx = StepContext(world, frame, q, obs, rng, steps, last, deadline, timing, attempt)
             decision, ex = self.step(ctx)
             if self.on_step is not None:
                 self.on_step(time.monotonic() - t_step, decision)
@@ -193,10 +222,11 @@ class PolicyRollout:
 
 
 def policy_chooser(policy) -> Chooser:
-    """The original agent's chooser: deterministic action, a seeded sample right after a rejected move."""
+    """The original agent's chooser: deterministic action, a seeded sample right after a rejected move and at every
+    step of a restart."""
     def choose(ctx: StepContext) -> StepDecision:
         t = time.perf_counter()
-        explore = ctx.last_status is not None and ctx.last_status is not ExecStatus.valid
+        explore = ctx.attempt > 0 or (ctx.last_status is not None and ctx.last_status is not ExecStatus.valid)
         action = policy.act(ctx.obs, deterministic=not explore, rng=ctx.rng)
         ctx.timing["policy"] = ctx.timing.get("policy", 0.0) + time.perf_counter() - t
         return StepDecision(action, "policy")

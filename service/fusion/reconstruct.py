@@ -11,7 +11,7 @@ One step (`reconstruct_action`):
 1. Find the risk cell of the experience that contains the current tool position (in T_k). Outside every
    risk cell the action is the policy's a_theta (``Outcome.outside``; the paper's "pi* reduces to pi_theta").
 2. Inside one, per round: a_theta from the actor (round 0: the original agent's own choice, i.e. the
-   deterministic action, or a sample right after a rejected move; later rounds: a seeded sample from the
+   deterministic action, or a sample right after a rejected move or in a restart; later rounds: a seeded sample from the
    actor's Gaussian, the paper's "SampleFrom pi_theta"), and a_E = (p_G - p_t, q_G) with (p_G, q_G) sampled from
    that cell's position and orientation GMMs (`experience_action`).
 3. Both are virtually executed from the current configuration and scored with the training environment's
@@ -359,7 +359,7 @@ def reconstruct_action(ctx, policy, experience: Experience | None, params: Fusio
     Outside every risk cell the action is a_theta and is not executed here (`execution` None).
     """
     t0 = time.perf_counter()
-    explore = ctx.last_status is not None and ctx.last_status is not ExecStatus.valid
+    explore = ctx.attempt > 0 or (ctx.last_status is not None and ctx.last_status is not ExecStatus.valid)
     # After a rejected virtual a_theta: 0 none yet; 1 rejected, flagged draw not made yet; 2 flagged draws made.
     refused = [0]
 

@@ -40,8 +40,9 @@ a plan is reproduced exactly when the budget is not binding (a step's rejection 
 clock; so does how far shortcutting gets).
 
 Result extras (`PlanResult.details`): `reconstruction` ("on", "gated", "no_experience"), `decisions`: one
-entry per step `{"source", "rejections", "outcome", "in_risk_cell"}` (and `cell`, the risk cell index),
-`outcomes`: counts per outcome, plus the rollout's `sources`, `chooser_rejections`, `rejected_moves`;
+entry per step of the returned rollout `{"source", "rejections", "outcome", "in_risk_cell", "attempt"}` (and `cell`,
+the risk cell index), `outcomes`: counts per outcome, plus the rollout's `sources`, `chooser_rejections`,
+`rejected_moves`, `attempts` and `attempt` (restarts, `service.agent.rollout`);
 `smoothing` (above); `timing.fusion` is the time spent choosing actions (virtual executions inside risk cells
 included), `timing.smoothing` the shortcutting's and `timing.retrieval` the retrieval's, when the planner
 retrieved (the feature computation of the scene and the index query, inside the budget).
@@ -54,7 +55,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from service.agent.rollout import MAX_STEPS, PATIENCE, PolicyRollout, StepContext, StepDecision
+from service.agent.rollout import MAX_STEPS, PATIENCE, RESTARTS, PolicyRollout, StepContext, StepDecision
 from service.experience.experience import Experience
 from service.fusion.reconstruct import FusionParams, reconstruct_action
 from service.scene.models import PlanResult, Scene
@@ -112,7 +113,7 @@ class AugmentChooser:
     def __call__(self, ctx: StepContext) -> StepDecision:
         rec = reconstruct_action(ctx, self.policy, self.experience, self.params)
         entry = {"source": rec.source.value, "rejections": int(rec.rejections), "outcome": rec.outcome.value,
-                 "in_risk_cell": bool(rec.in_risk_cell)}
+                 "in_risk_cell": bool(rec.in_risk_cell), "attempt": ctx.attempt}
         if rec.cell is not None:
             entry["cell"] = list(rec.cell)
         self.log.append(entry)
@@ -133,13 +134,17 @@ class AugmentPlanner:
     """The augment agent as a `StepPlanner` (registry name "augment").
 
     similarity_gate: module docstring; params / overrides: `FusionParams` (tau, epsilon, max_step_s); smooth:
-    shortcut a successful path (module docstring)."""
+    shortcut a successful path (module docstring); restarts: rollouts after a failed one, sampling the actor at
+    every step (`service.agent.rollout`; `auto` runs none, its later stages take over)."""
 
     name = "augment"
 
     def __init__(self, similarity_gate: float | None = DEFAULT_GATE, max_steps: int = MAX_STEPS,
                  patience: int = PATIENCE, params: FusionParams | None = None, smooth: bool = DEFAULT_SMOOTH,
-                 **overrides: Any):
+                 restarts: int = RESTARTS, **overrides: Any):
+        if restarts < 0:
+            raise ValueError("restarts must be >= 0")
+        self.restarts = int(restarts)
         self.similarity_gate = None if similarity_gate is None else float(similarity_gate)
         self.max_steps, self.patience = int(max_steps), int(patience)
         self.smooth = bool(smooth)
@@ -173,7 +178,7 @@ class AugmentPlanner:
         rollout = PolicyRollout(chooser, self.name, self.max_steps, self.patience,
                                 obs_extension=context.policy().obs_extension)
         world = context.world(scene)
-        result = rollout.run(scene, world, max(0.0, deadline - time.monotonic()), seed)
+        result = rollout.run(scene, world, max(0.0, deadline - time.monotonic()), seed, restarts=self.restarts)
         if result.success and self.smooth:
             shortcut_result(result, world, deadline - SMOOTH_RESERVE_S)
         result.planning_time_s = time.monotonic() - t0
@@ -181,8 +186,10 @@ class AugmentPlanner:
         if retrieved is not None:
             result.experience = retrieved.ref
         outcomes: dict[str, int] = {}
-        for e in chooser.log:
+        attempt = result.details.get("attempt", 0)
+        decisions = [e for e in chooser.log if e["attempt"] == attempt]  # the returned rollout's
+        for e in decisions:
             outcomes[e["outcome"]] = outcomes.get(e["outcome"], 0) + 1
-        result.details.update(reconstruction=mode, decisions=chooser.log, outcomes=outcomes,
+        result.details.update(reconstruction=mode, decisions=decisions, outcomes=outcomes,
                               params={**dataclasses.asdict(self.params), "similarity_gate": self.similarity_gate})
         return result

@@ -119,7 +119,7 @@ class AutoPlanner:
         self.augment_share = float(augment_share)
         self.demonstration, self.dry_run_gate, self.polish = bool(demonstration), bool(dry_run_gate), bool(polish)
         self.polish_s = float(polish_s)
-        self.augment = AugmentPlanner(max_steps=int(augment_steps), smooth=False)
+        self.augment = AugmentPlanner(max_steps=int(augment_steps), smooth=False, restarts=0)
         self.sampler = OmplPlanner(sampler, name=self.name, experience_goals=int(experience_goals),
                                    stop_on_first=True, **{**SAMPLER_OPTIONS, **sampler_options})
 

@@ -3,14 +3,16 @@
 
     result = OriginalPlanner().plan(scene, budget_s=2.0, seed=0, context=PlanContext.local())
 
-Same seed, same plan (the actor's deterministic action; a seeded sample right after a rejected move).
+Same seed, same plan (the actor's deterministic action; a seeded sample right after a rejected move). A rollout
+that fails is followed by up to `restarts` (default `RESTARTS`) rollouts sampling the actor's Gaussian at every step
+(`PolicyRollout.run`); the first that reaches is the plan.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from service.agent.observation import EXTENSIONS, observe
-from service.agent.rollout import MAX_STEPS, PATIENCE, Chooser, PolicyRollout, policy_chooser
+from service.agent.rollout import MAX_STEPS, PATIENCE, RESTARTS, Chooser, PolicyRollout, policy_chooser
 from service.scene.models import PlanResult, Scene
 
 
@@ -19,8 +21,10 @@ class OriginalPlanner:
 
     name = "original"
 
-    def __init__(self, max_steps: int = MAX_STEPS, patience: int = PATIENCE):
-        self.max_steps, self.patience = int(max_steps), int(patience)
+    def __init__(self, max_steps: int = MAX_STEPS, patience: int = PATIENCE, restarts: int = RESTARTS):
+        if restarts < 0:
+            raise ValueError("restarts must be >= 0")
+        self.max_steps, self.patience, self.restarts = int(max_steps), int(patience), int(restarts)
 
     def chooser(self, scene: Scene, context) -> tuple[Chooser, None]:
         return policy_chooser(context.policy()), None
@@ -29,7 +33,7 @@ class OriginalPlanner:
         choose, _ = self.chooser(scene, context)
         rollout = PolicyRollout(choose, self.name, self.max_steps, self.patience,
                                 obs_extension=context.policy().obs_extension)
-        return rollout.run(scene, context.world(scene), budget_s, seed)
+        return rollout.run(scene, context.world(scene), budget_s, seed, restarts=self.restarts)
 
     def warm_up(self, scene: Scene, context) -> None:
         """Pay the per-process costs (robot loading, first forward pass) before the first timed plan."""

@@ -32,6 +32,10 @@ success flag is recorded but never counted. Output, under --out (default `runs/b
   time over all attempts; and the ratio of the median path length to the median straight-line distance
   (start tool position to k) over the same successful scenes.
 
+A planner is named by its registry name, optionally with constructor options in brackets, so that variants run in
+the same command (an ablation): `--planners 'original[restarts=0],original'` (values read as JSON, else as strings;
+a result's `planner` is the whole spec).
+
 Quantiles are NumPy's default (linear interpolation between order statistics).
 """
 from __future__ import annotations
@@ -256,7 +260,38 @@ def _context(scene_id: str | None = None):
     return PlanContext.local(_worker["model"], base, worlds=_worker["worlds"])
 
 
-def _init_worker(warm_scene: str, planner_names: list[str], margin: float, model: str, base: str | None,
+def parse_planners(text: str) -> list[str]:
+    """`--planners` -> planner specs ("name" or "name[key=value,...]"); commas inside brackets do not split."""
+    specs, depth, start = [], 0, 0
+    for i, c in enumerate(text + ","):
+        depth += (c == "[") - (c == "]")
+        if c == "," and depth == 0:
+            if text[start:i].strip():
+                specs.append(text[start:i].strip())
+            start = i + 1
+    return specs
+
+
+def planner_spec(spec: str) -> tuple[str, dict[str, Any]]:
+    """"original[restarts=0]" -> ("original", {"restarts": 0}); ValueError naming what is malformed."""
+    name, bracket, rest = spec.partition("[")
+    if not bracket:
+        return spec, {}
+    if not rest.endswith("]"):
+        raise ValueError(f"planner {spec!r}: options must end with ']'")
+    options: dict[str, Any] = {}
+    for item in filter(None, (x.strip() for x in rest[:-1].split(","))):
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise ValueError(f"planner {spec!r}: option {item!r} is not key=value")
+        try:
+            options[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key.strip()] = value.strip()
+    return name.strip(), options
+
+
+def _init_worker(warm_scene: str, specs: list[str], margin: float, model: str, base: str | None,
                  leave_one_out: bool = False) -> None:
     """The worker's planning conditions (one WorldProvider over WorldConfig(margin)), planners, actor and base;
     each planner's `warm_up(scene, context)` (where it has one) pays per-process costs (robot loading, imports,
@@ -274,8 +309,9 @@ def _init_worker(warm_scene: str, planner_names: list[str], margin: float, model
     _worker["leave_one_out"], _worker["bases"] = leave_one_out, {}
     _worker["planners"] = {}
     scene = load_scene(warm_scene)
-    for name in planner_names:
-        planner = _worker["planners"][name] = get_planner(name)
+    for spec in specs:
+        name, options = planner_spec(spec)
+        planner = _worker["planners"][spec] = get_planner(name, **options)
         warm = getattr(planner, "warm_up", None)
         if callable(warm):
             warm(scene, _context())
@@ -356,7 +392,8 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--split", help="dataset split, e.g. test-simple or test-complex (with --scenes: a label, "
                                     "default the folder's name)")
-    ap.add_argument("--planners", default=",".join(DEFAULT_PLANNERS), help="comma-separated registry names")
+    ap.add_argument("--planners", default=",".join(DEFAULT_PLANNERS),
+                    help="comma-separated registry names, each optionally with options: 'original[restarts=0]'")
     ap.add_argument("--budget", type=float, default=2.0, help="planning budget per plan, s (default 2)")
     ap.add_argument("--scenes", type=Path, help="scene directory (default data/scenes/<split>)")
     ap.add_argument("--out", type=Path, help="output directory (default runs/bench/planners/<split>)")
@@ -384,15 +421,25 @@ def main(argv: list[str] | None = None) -> int:
     scenes_dir = args.scenes or Path("data/scenes") / args.split
     out = args.out or Path("runs/bench/planners") / args.split
     out.mkdir(parents=True, exist_ok=True)
-    planners = [p.strip() for p in args.planners.split(",") if p.strip()]
+    planners = parse_planners(args.planners)
     title = f"{args.split}: budget {args.budget:g} s, seed {args.seed}, margin {1000 * args.margin:g} mm"
 
     if not args.summary_only:
-        from service.planning.planners import planner_names
+        from service.planning.planners import get_planner, planner_names
 
-        unknown = [p for p in planners if p not in planner_names()]
+        try:
+            parsed = [planner_spec(p) for p in planners]
+        except ValueError as exc:
+            ap.error(str(exc))
+        unknown = [name for name, _ in parsed if name not in planner_names()]
         if unknown:
             ap.error(f"unknown planners {unknown}; known: {planner_names()}")
+        for spec, (name, options) in zip(planners, parsed):
+            if options:
+                try:  # a misspelt or invalid option fails here, not in every worker
+                    get_planner(name, **options)
+                except (TypeError, ValueError) as exc:
+                    ap.error(f"planner {spec!r}: {exc}")
         scene_files = sorted(scenes_dir.glob("*.json"))
         if args.limit is not None:
             scene_files = scene_files[: args.limit]

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -122,3 +123,25 @@ def test_resume_drops_truncated_line_and_refuses_other_budget(results):
         _load_done(results, 5.0, 0, 0.001)
     with pytest.raises(SystemExit):  # another margin is another experiment
         _load_done(results, 2.0, 0, 0.002)
+
+
+def test_planner_specs_carry_options_and_name_what_is_malformed():
+    from bench.planners import parse_planners, planner_spec
+
+    specs = parse_planners("ompl:aorrtc, original[restarts=0],augment[restarts=1,smooth=false],auto")
+    assert specs == ["ompl:aorrtc", "original[restarts=0]", "augment[restarts=1,smooth=false]", "auto"]
+    assert planner_spec(specs[0]) == ("ompl:aorrtc", {})
+    assert planner_spec(specs[2]) == ("augment", {"restarts": 1, "smooth": False})
+    assert planner_spec("ompl:aorrtc[sampler=x]") == ("ompl:aorrtc", {"sampler": "x"})
+    for bad in ("original[restarts=0", "original[restarts]"):
+        with pytest.raises(ValueError, match="original"):
+            planner_spec(bad)
+
+
+def test_the_harness_refuses_an_option_a_planner_does_not_take(capsys, tmp_path):
+    from bench.planners import main
+
+    scenes = Path(__file__).resolve().parents[1] / "data" / "scenes-v2" / "train"
+    with pytest.raises(SystemExit):
+        main(["--scenes", str(scenes), "--planners", "original[restart=0]", "--limit", "1", "--out", str(tmp_path)])
+    assert "original[restart=0]" in capsys.readouterr().err

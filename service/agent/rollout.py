@@ -29,23 +29,27 @@ but building the result follows the loop.
 Restarts (`run(..., restarts=n)`): a rollout that failed (not out of time) is followed by up to n more from
 `scene.start_joints`, in the same planning World and budget, each drawing *every* action from the actor's Gaussian
 (`ctx.attempt > 0`; seeded by (seed, attempt)); the first that reaches is the plan. They cost no extra choice: the
-scene's extension is computed once per plan. A restart is begun only if the longest rollout so far would still
-end before the deadline. If none reaches, the first rollout's result (deterministic, its failure reason) is
-returned; `details.attempts` lists every rollout's `{failure, steps, seconds}` and `details.attempt` the one
-returned. This is planning with the stochastic policy in simulation, as the augment agent's rejection sampling
-is; the robot executes the one returned plan.
+scene's extension is computed once per plan, and the slowest-step rule carries over from one rollout to the next.
+A restart is begun only if the longest rollout so far would still end before the deadline: one that could not
+finish would only spend the budget (a failed plan would then always take all of it), at the price of a restart
+that might have reached early (on a slower machine, a long first rollout leaves none). If none reaches, the first
+rollout's result (deterministic, its failure reason) is returned; with restarts > 0, `details.attempts` lists
+every rollout's `{failure, steps, seconds}` and `details.attempt` the one returned. This is planning with the
+stochastic policy in simulation, as the augment agent's rejection sampling is; the robot executes the one
+returned plan.
 
 Moves are accepted or rejected as in training (`service.agent.env`): a rejected move leaves the arm where
 it is and counts as a step. After `patience` consecutive rejections the plan stops with the last rejection's
 reason (`collision` or `invalid_ik`); otherwise it ends with success, `max_steps` or `timeout`.
 
 Timing (`PlanResult.timing`, seconds): `policy` (what the chooser reports), `ik` and `collision` (what the
-World's `WorldStats` recorded during the run, candidate executions inside a chooser included), `total`.
+World's `WorldStats` recorded during the run, candidate executions inside a chooser included), `extension`,
+`total`; summed over every rollout of the plan, while `steps`, the paths and `details` describe the one returned.
 
 `policy_chooser` is the original agent: the actor's deterministic action, except right after a rejected
-move, where it samples from the actor's Gaussian with the rollout's seeded generator (the refusal flag
-changes the observation only once, so a deterministic policy could repeat a refused move until the step
-limit). Same seed, same plan.
+move and at every step of a restart (`explores`), where it samples from the actor's Gaussian with the
+rollout's seeded generator (the refusal flag changes the observation only once, so a deterministic policy
+could repeat a refused move until the step limit). Same seed, same plan, where the budget does not bind.
 """
 from __future__ import annotations
 
@@ -137,18 +141,21 @@ class PolicyRollout:
         deadline = t0 + float(budget_s)
         timing: dict[str, float] = {"policy": 0.0}
         ik0, col0 = world.stats.ik, world.stats.collision
+        restarts = check_restarts(restarts)
         frame = frame or scene_frame(scene)
+        t_ext = time.monotonic()
         extra = scene_extension(self.obs_extension, world, frame, deadline)
-        timing["extension"] = time.monotonic() - t0
-        result, attempts, longest = None, [], 0.0
+        timing["extension"] = time.monotonic() - t_ext
+        result, attempts, longest, slowest = None, [], 0.0, 0.0
         while len(attempts) <= restarts:
             t = time.monotonic()
             if attempts and t + longest >= deadline:
                 break
-            plan = self._loop(scene, world, frame, deadline, seed, timing, extra, len(attempts))
-            longest = max(longest, time.monotonic() - t)
+            plan, slowest = self._loop(scene, world, frame, deadline, seed, timing, extra, len(attempts), slowest)
+            seconds = time.monotonic() - t
+            longest = max(longest, seconds)
             attempts.append({"failure": plan.failure.value if plan.failure else None, "steps": plan.steps,
-                             "seconds": round(time.monotonic() - t, 4)})
+                             "seconds": round(seconds, 4)})
             if result is None or plan.success:
                 result = plan
             if plan.success or plan.failure is Failure.timeout:
@@ -162,7 +169,9 @@ class PolicyRollout:
         return result
 
     def _loop(self, scene: Scene, world: World, frame: TargetFrame, deadline: float, seed: int,
-              timing: dict[str, float], extra: np.ndarray | None, attempt: int) -> PlanResult:
+              timing: dict[str, float], extra: np.ndarray | None, attempt: int,
+              slowest: float) -> tuple[PlanResult, float]:
+        """One rollout -> (its result, the slowest step so far, `slowest` the earlier rollouts')."""
         rng = np.random.default_rng(seed if attempt == 0 else [seed, attempt])
         q = np.asarray(scene.start_joints, float)
         joint_path = [q.copy()]
@@ -176,7 +185,6 @@ class PolicyRollout:
         success, failure, steps = False, None, 0
         length = 0.0
         chain = tool_chain(world.spec)
-        slowest = 0.0  # the longest step so far: a step that would not end before the deadline is not begun
         while True:
             if world.is_cutting_pose(q):
                 success = True
@@ -218,7 +226,20 @@ class PolicyRollout:
             path_length_m=length, planning_time_s=0.0, steps=steps,
             timing=timing,
             details={"seed": seed, "rejected_moves": rejected_moves, "chooser_rejections": chooser_rejections,
-                     "sources": sources, "margin_m": world.margin})
+                     "sources": sources, "margin_m": world.margin}), slowest
+
+
+def check_restarts(restarts: int) -> int:
+    """`restarts` as an int; ValueError if negative (a planner's option, checked where it is given)."""
+    if int(restarts) < 0:
+        raise ValueError(f"restarts must be >= 0, got {restarts}")
+    return int(restarts)
+
+
+def explores(ctx: StepContext) -> bool:
+    """Whether the original agent's choice at `ctx` is a sample of the actor's Gaussian rather than its mean: right
+    after a rejected move and at every step of a restart."""
+    return ctx.attempt > 0 or (ctx.last_status is not None and ctx.last_status is not ExecStatus.valid)
 
 
 def policy_chooser(policy) -> Chooser:
@@ -226,8 +247,7 @@ def policy_chooser(policy) -> Chooser:
     step of a restart."""
     def choose(ctx: StepContext) -> StepDecision:
         t = time.perf_counter()
-        explore = ctx.attempt > 0 or (ctx.last_status is not None and ctx.last_status is not ExecStatus.valid)
-        action = policy.act(ctx.obs, deterministic=not explore, rng=ctx.rng)
+        action = policy.act(ctx.obs, deterministic=not explores(ctx), rng=ctx.rng)
         ctx.timing["policy"] = ctx.timing.get("policy", 0.0) + time.perf_counter() - t
         return StepDecision(action, "policy")
     return choose

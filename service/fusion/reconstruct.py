@@ -76,12 +76,13 @@ from typing import Any, Callable
 import numpy as np
 
 from service.agent.env import transition_reward
+from service.agent.rollout import explores
 from service.agent.observation import (COLLISION, GAMMA, LAMBDA, action_quat_local, action_to_world,
                                        canonical_quat)
 from service.experience.experience import Experience, RiskCell
 from service.scene.frames import TargetFrame
 from service.scene.geometry import slerp
-from service.sim.world import ExecStatus, Execution, World
+from service.sim.world import Execution, World
 
 TAU = 0.25
 """Softmax temperature of the fusion weights, in reward units (module docstring; tuned on `experience`)."""
@@ -359,7 +360,7 @@ def reconstruct_action(ctx, policy, experience: Experience | None, params: Fusio
     Outside every risk cell the action is a_theta and is not executed here (`execution` None).
     """
     t0 = time.perf_counter()
-    explore = ctx.attempt > 0 or (ctx.last_status is not None and ctx.last_status is not ExecStatus.valid)
+    explore = explores(ctx)
     # After a rejected virtual a_theta: 0 none yet; 1 rejected, flagged draw not made yet; 2 flagged draws made.
     refused = [0]
 

@@ -42,7 +42,8 @@ clock; so does how far shortcutting gets).
 Result extras (`PlanResult.details`): `reconstruction` ("on", "gated", "no_experience"), `decisions`: one
 entry per step of the returned rollout `{"source", "rejections", "outcome", "in_risk_cell", "attempt"}` (and `cell`,
 the risk cell index), `outcomes`: counts per outcome, plus the rollout's `sources`, `chooser_rejections`,
-`rejected_moves`, `attempts` and `attempt` (restarts, `service.agent.rollout`);
+`rejected_moves`, and with restarts > 0 (not in `auto`'s augment stage) `attempts` and `attempt`
+(`service.agent.rollout`);
 `smoothing` (above); `timing.fusion` is the time spent choosing actions (virtual executions inside risk cells
 included), `timing.smoothing` the shortcutting's and `timing.retrieval` the retrieval's, when the planner
 retrieved (the feature computation of the scene and the index query, inside the budget).
@@ -55,7 +56,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from service.agent.rollout import MAX_STEPS, PATIENCE, RESTARTS, PolicyRollout, StepContext, StepDecision
+from service.agent.rollout import (MAX_STEPS, PATIENCE, RESTARTS, PolicyRollout, StepContext, StepDecision,
+                                   check_restarts)
 from service.experience.experience import Experience
 from service.fusion.reconstruct import FusionParams, reconstruct_action
 from service.scene.models import PlanResult, Scene
@@ -142,9 +144,7 @@ class AugmentPlanner:
     def __init__(self, similarity_gate: float | None = DEFAULT_GATE, max_steps: int = MAX_STEPS,
                  patience: int = PATIENCE, params: FusionParams | None = None, smooth: bool = DEFAULT_SMOOTH,
                  restarts: int = RESTARTS, **overrides: Any):
-        if restarts < 0:
-            raise ValueError("restarts must be >= 0")
-        self.restarts = int(restarts)
+        self.restarts = check_restarts(restarts)
         self.similarity_gate = None if similarity_gate is None else float(similarity_gate)
         self.max_steps, self.patience = int(max_steps), int(patience)
         self.smooth = bool(smooth)

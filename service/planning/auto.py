@@ -107,11 +107,14 @@ class AutoPlanner:
 
     def __init__(self, augment_share: float = AUGMENT_SHARE, experience_goals: int = EXPERIENCE_GOALS,
                  augment_steps: int = AUGMENT_STEPS, sampler: str = SAMPLER, demonstration: bool = True,
-                 dry_run_gate: bool = True, polish: bool = True, polish_s: float = POLISH_S, **sampler_options):
+                 dry_run_gate: bool = True, polish: bool = True, polish_s: float = POLISH_S, augment_restarts: int = 0,
+                 **sampler_options):
         """`demonstration`: a dry run of the choice that reached the cutting pose is the plan when the agent
         fails; `dry_run_gate`: the augment agent runs only where that dry run reached; `polish`: the augment and
         demonstration plans are shortened as the sampler's are (greedy, goal switching among the choice's cutting
-        configurations, partial shortcuts, for at most `polish_s`; else the greedy pass only) (module docstring)."""
+        configurations, partial shortcuts, for at most `polish_s`; else the greedy pass only); `augment_restarts`:
+        the augment stage's restarts (`service.agent.rollout`), none by default: where the agent fails the dry run
+        is already a plan, and the stages were tuned without them (module docstring)."""
         if not 0.0 < augment_share < 1.0:
             raise ValueError("augment_share must lie in (0, 1)")
         if not polish_s > 0.0:
@@ -119,7 +122,7 @@ class AutoPlanner:
         self.augment_share = float(augment_share)
         self.demonstration, self.dry_run_gate, self.polish = bool(demonstration), bool(dry_run_gate), bool(polish)
         self.polish_s = float(polish_s)
-        self.augment = AugmentPlanner(max_steps=int(augment_steps), smooth=False, restarts=0)
+        self.augment = AugmentPlanner(max_steps=int(augment_steps), smooth=False, restarts=augment_restarts)
         self.sampler = OmplPlanner(sampler, name=self.name, experience_goals=int(experience_goals),
                                    stop_on_first=True, **{**SAMPLER_OPTIONS, **sampler_options})
 

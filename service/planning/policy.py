@@ -12,7 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 from service.agent.observation import EXTENSIONS, observe
-from service.agent.rollout import MAX_STEPS, PATIENCE, RESTARTS, Chooser, PolicyRollout, policy_chooser
+from service.agent.rollout import (MAX_STEPS, PATIENCE, RESTARTS, Chooser, PolicyRollout, check_restarts,
+                                   policy_chooser)
 from service.scene.models import PlanResult, Scene
 
 
@@ -22,9 +23,7 @@ class OriginalPlanner:
     name = "original"
 
     def __init__(self, max_steps: int = MAX_STEPS, patience: int = PATIENCE, restarts: int = RESTARTS):
-        if restarts < 0:
-            raise ValueError("restarts must be >= 0")
-        self.max_steps, self.patience, self.restarts = int(max_steps), int(patience), int(restarts)
+        self.max_steps, self.patience, self.restarts = int(max_steps), int(patience), check_restarts(restarts)
 
     def chooser(self, scene: Scene, context) -> tuple[Chooser, None]:
         return policy_chooser(context.policy()), None

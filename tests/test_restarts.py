@@ -58,12 +58,18 @@ def test_a_restart_reaches_where_the_deterministic_rollout_failed():
     assert plan.steps == attempts[-1]["steps"] and plan.joint_path[0] == list(scene.start_joints)
     again = _plan(OriginalPlanner(restarts=2), scene)
     assert again.joint_path == plan.joint_path  # seeded by (seed, attempt)
+    # a sampled rollout wanders: the plan a restart won is shortcut, and measured as the checker measures it
+    raw = _plan(OriginalPlanner(restarts=2, smooth_restarts=False), scene)
+    assert plan.details["smoothing"]["raw_path_length_m"] == pytest.approx(raw.path_length_m)
+    assert plan.path_length_m < raw.path_length_m and raw.joint_path[0] == plan.joint_path[0]
+    assert check_plan(scene, plan.joint_path).path_length_m == pytest.approx(plan.path_length_m, abs=1e-6)
 
 
 def test_a_plan_that_reaches_first_time_is_not_restarted_and_all_failed_returns_the_first():
     reached = _plan(OriginalPlanner(restarts=2), _scene("train-0000"))
     assert reached.success and reached.details["attempts"] == [
         {**reached.details["attempts"][0], "failure": None}] and reached.details["attempt"] == 0
+    assert "smoothing" not in reached.details  # the first rollout's plan is the actor's own path
     scene = _scene("train-0012")  # every rollout refused against the same obstacle
     first = _plan(OriginalPlanner(restarts=0), scene)
     plan = _plan(OriginalPlanner(restarts=2), scene)

@@ -38,7 +38,7 @@ from typing import Any, Sequence
 import gymnasium as gym
 import numpy as np
 
-from service.agent.extension import scene_extension
+from service.agent.extension import View, scene_view
 from service.agent.observation import ACT_DIM, GAMMA, LAMBDA, action_to_world, obs_dim, observe
 from service.lru import LRU
 from service.scene.frames import TargetFrame, scene_frame
@@ -108,8 +108,9 @@ class PickEnv(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)
         self._worlds: LRU[str, World] = LRU(max(1, int(world_cache)), on_evict=World.close)
         self._frames: dict[str, TargetFrame] = {}
-        self._extras: dict[str, np.ndarray | None] = {}
+        self._views: dict[str, View] = {}
         self.extra_obs: np.ndarray | None = None
+        self.obs_frame: TargetFrame | None = None
         self.world: World | None = None
         self.frame: TargetFrame | None = None
         self.q: np.ndarray | None = None
@@ -126,11 +127,12 @@ class PickEnv(gym.Env):
             self._frames[scene.id] = scene_frame(scene)
         return self._frames[scene.id]
 
-    def extra_for(self, scene: Scene) -> np.ndarray | None:
-        """The scene's observation extension (computed once per scene), or None without one."""
-        if scene.id not in self._extras:
-            self._extras[scene.id] = scene_extension(self.obs_extension, self.world_for(scene), self.frame_for(scene))
-        return self._extras[scene.id]
+    def view_for(self, scene: Scene) -> View:
+        """The scene's observation extension (None without one) and observation frame, computed once per scene
+        (`service.agent.extension.scene_view`)."""
+        if scene.id not in self._views:
+            self._views[scene.id] = scene_view(self.obs_extension, self.world_for(scene), self.frame_for(scene))
+        return self._views[scene.id]
 
     @property
     def scene(self) -> Scene:
@@ -150,11 +152,11 @@ class PickEnv(gym.Env):
         scene = self.scenes[i]
         self.world = self.world_for(scene)
         self.frame = self.frame_for(scene)
-        self.extra_obs = self.extra_for(scene)
+        self.extra_obs, self.obs_frame = self.view_for(scene)
         start = options.get("start_q")
         self.q = np.asarray(scene.start_joints if start is None else start, float).copy()
         self.steps = 0
-        obs = observe(self.world, self.q, False, self.frame, self.extra_obs)
+        obs = observe(self.world, self.q, False, self.obs_frame, self.extra_obs)
         return obs, {"scene_id": scene.id, "scene_index": i, "q": self.q.copy()}
 
     def step(self, action):
@@ -167,7 +169,7 @@ class PickEnv(gym.Env):
         self.steps += 1
         terminated = success
         truncated = (not terminated) and self.steps >= self.max_steps
-        obs = observe(self.world, self.q, not ex.valid, self.frame, self.extra_obs)
+        obs = observe(self.world, self.q, not ex.valid, self.obs_frame, self.extra_obs)
         info.update(status=ex.status.value, success=success, scene_id=self.scene.id, q=self.q.copy())
         return obs, float(reward), terminated, truncated, info
 

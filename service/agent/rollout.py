@@ -22,19 +22,22 @@ move from it without executing again; otherwise the rollout executes `decision.a
 `World.execute(q, dp, q_target, LAMBDA, GAMMA)` at the World's collision margin. `PolicyRollout.step` does
 one decide-and-execute step and is what a stateless `/v1/step` needs; `PolicyRollout.run` is the whole loop.
 
-Budget: a step is begun only if the slowest step so far would still end before the deadline (else the
+Budget: the approach choice may take CHOICE_SHARE of it (it then stops with what it has); a step is begun only if the slowest step so far would still end before the deadline (else the
 plan stops with `timeout` and the path so far); the path length is accumulated step by step, so nothing
 but building the result follows the loop.
 
 Restarts (`run(..., restarts=n)`): a rollout that failed (not out of time) is followed by up to n more from
 `scene.start_joints`, in the same planning World and budget, each drawing *every* action from the actor's Gaussian
-(`ctx.attempt > 0`; seeded by (seed, attempt)); the first that reaches is the plan. They cost no extra choice: the
+(`ctx.attempt > 0`; seeded by (seed, attempt)) and, where the actor observes the approach choice
+(`switch_approach`), going in along the choice's next alternative (`Choice.alternatives`; when they run out, along
+the chosen approach again); the first that reaches is the plan. They cost no extra choice: the
 scene's extension is computed once per plan, and the slowest-step rule carries over from one rollout to the next.
 A restart is begun only if the longest rollout so far would still end before the deadline: one that could not
 finish would only spend the budget (a failed plan would then always take all of it), at the price of a restart
 that might have reached early (on a slower machine, a long first rollout leaves none). If none reaches, the first
 rollout's result (deterministic, its failure reason) is returned; with restarts > 0, `details.attempts` lists
-every rollout's `{failure, steps, seconds}` and `details.attempt` the one returned. This is planning with the
+every rollout's `{failure, steps, seconds, approach}` (0: the chosen approach, i: its i-th alternative) and
+`details.attempt` the one returned. This is planning with the
 stochastic policy in simulation, as the augment agent's rejection sampling is; the robot executes the one
 returned plan.
 
@@ -59,16 +62,22 @@ from typing import Any, Callable
 
 import numpy as np
 
-from service.agent.extension import scene_extension
+from service.agent.extension import View, scene_views
 from service.agent.observation import GAMMA, LAMBDA, action_to_world, observe
+from service.agent.scripted import AIMS
 from service.scene.frames import TargetFrame, scene_frame
 from service.scene.models import Failure, PlanResult, Scene
 from service.sim.kinematics import tool_chain
 from service.sim.world import MOTION_RESOLUTION, ExecStatus, Execution, World, interpolate
 
-RESTARTS = 2
+RESTARTS = 4
 """The RL planners' default number of restarts (module docstring); the training curve and `auto`'s augment stage
-use none. Chosen on tuning splits (README, "The original agent")."""
+use none. Chosen on tuning splits (README, "The original agent"): 2 on December 21 night; 4 since restarts go in along
+the choice's alternatives (v2 `experience`: original 71 -> 75 %, augment 74 -> 77 %; own validation 94 -> 95 % and
+94 -> 94 %)."""
+CHOICE_SHARE = 0.5
+"""Share of the budget the approach choice (the "approach" extension) may take before it stops with what it has
+(`scripted.Choice.truncated`): the rollouts keep the rest."""
 MAX_STEPS = 100
 """Default step limit of a plan (rejected moves count). Twice the training episode length: on the
 `experience` split it lifted the original agent from 57 % to 63 % and the augment agent from 84 % to 90 %
@@ -134,9 +143,12 @@ class PolicyRollout:
         return decision, ex
 
     def run(self, scene: Scene, world: World, budget_s: float = 2.0, seed: int = 0,
-            frame: TargetFrame | None = None, restarts: int = 0) -> PlanResult:
+            frame: TargetFrame | None = None, restarts: int = 0, switch_approach: bool = True,
+            aims=AIMS) -> PlanResult:
         """Plan from `scene.start_joints` in `world` (a planning World of `scene`, `WorldConfig.build`), with up to
-        `restarts` restarts after a failed rollout (module docstring)."""
+        `restarts` restarts after a failed rollout, along the choice's alternative approaches where
+        `switch_approach` and the actor observes one (module docstring); `aims`: the approach choice's aim points
+        (`service.agent.scripted.AIMS`)."""
         t0 = time.monotonic()
         deadline = t0 + float(budget_s)
         timing: dict[str, float] = {"policy": 0.0}
@@ -144,18 +156,20 @@ class PolicyRollout:
         restarts = check_restarts(restarts)
         frame = frame or scene_frame(scene)
         t_ext = time.monotonic()
-        extra = scene_extension(self.obs_extension, world, frame, deadline)
+        views = scene_views(self.obs_extension, world, frame, min(deadline, t0 + CHOICE_SHARE * float(budget_s)),
+                            1 + restarts if switch_approach else 1, aims)
         timing["extension"] = time.monotonic() - t_ext
         result, attempts, longest, slowest = None, [], 0.0, 0.0
         while len(attempts) <= restarts:
             t = time.monotonic()
             if attempts and t + longest >= deadline:
                 break
-            plan, slowest = self._loop(scene, world, frame, deadline, seed, timing, extra, len(attempts), slowest)
+            i = len(attempts)
+            plan, slowest = self._loop(scene, world, frame, deadline, seed, timing, views[i % len(views)], i, slowest)
             seconds = time.monotonic() - t
             longest = max(longest, seconds)
             attempts.append({"failure": plan.failure.value if plan.failure else None, "steps": plan.steps,
-                             "seconds": round(seconds, 4)})
+                             "seconds": round(seconds, 4), "approach": i % len(views)})
             if result is None or plan.success:
                 result = plan
             if plan.success or plan.failure is Failure.timeout:
@@ -169,14 +183,14 @@ class PolicyRollout:
         return result
 
     def _loop(self, scene: Scene, world: World, frame: TargetFrame, deadline: float, seed: int,
-              timing: dict[str, float], extra: np.ndarray | None, attempt: int,
+              timing: dict[str, float], view: View, attempt: int,
               slowest: float) -> tuple[PlanResult, float]:
         """One rollout -> (its result, the slowest step so far, `slowest` the earlier rollouts')."""
         rng = np.random.default_rng(seed if attempt == 0 else [seed, attempt])
         q = np.asarray(scene.start_joints, float)
         joint_path = [q.copy()]
         tool_path = [world.fk(q).as_list()]
-        obs = observe(world, q, False, frame, extra)
+        obs = observe(world, q, False, view.frame, view.extra)
         last: ExecStatus | None = None
         run_of_rejections = 0
         rejected_moves = 0
@@ -218,7 +232,7 @@ class PolicyRollout:
                 if run_of_rejections >= self.patience:
                     failure = Failure.collision if ex.status is ExecStatus.collision else Failure.invalid_ik
                     break
-            obs = observe(world, q, not ex.valid, frame, extra)
+            obs = observe(world, q, not ex.valid, view.frame, view.extra)
             slowest = max(slowest, time.monotonic() - t_step)
         return PlanResult(
             scene_id=scene.id, planner=self.planner, success=success, failure=failure,

@@ -26,6 +26,15 @@ Two parts:
      (`auto` uses it).
      This is virtual execution in the scene the planner is given, as fusion's rejection sampling does, so
      it is run-time information; the generator's stored witness is never read.
+   - aim points: the goal region holds the tool anywhere within delta of k, and in dense clutter the hand often
+     cannot come in onto k itself while it can stop 1 cm short of it or beside it (AORRTC's cutting
+     configurations on v2 `experience` lie a median ~1 cm from k). While no dry run has reached, the candidates
+     are built again around each aim point of `AIMS` (k moved by AIM_FRACTION * delta along T_k's axes, toward
+     the robot first), with fewer IK tries (AIM_IK) and dry runs (AIM_DRY_RUNS) each; the chosen approach keeps
+     its aim (`Approach.aim`), and a policy observes the scene from it (`aim_frame`: T_k moved to the aim point,
+     the same axes, so actions mean the same; the 20-D observation's distance d stays the distance to k).
+   - the choice keeps the approaches it did not take (`Choice.alternatives`, best first): the RL planners'
+     restarts go in along them.
 2. `scripted_action(obs, approach)`: the step rule, a function of the 20-D observation and the chosen
    approach only (so that the actor, which sees the observation, can imitate it where the approach is
    implied by what it sees; see docs/agent-v2.md for where it is not):
@@ -119,6 +128,21 @@ DRY_STEPS = 50
 TRANSIT_STEPS = 40
 """Commanded poses simulated from the start to the pre-cut point (the step limit is 100, training 50)."""
 
+AIM_FRACTION = 0.5
+"""Distance of the other aim points from k, as a fraction of the goal region's delta (1 cm of the contract's 2 cm:
+the rest is slack for the last step)."""
+AIMS = ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0),
+        (0.0, 0.0, -1.0))
+"""Directions (in T_k, toward the robot first) of the aim points whose candidates `choose_approach` checks in turn,
+k itself first, while no dry run has reached the cutting pose (`Approach.aim`). Measured on the tuning splits with
+and without them in one command (README, "Aim points and alternative approaches")."""
+AIM_COST = 10.0
+"""Cost per metre of an aim point's distance from k."""
+AIM_IK = 12
+"""Candidates whose IK is tried per aim point after the first (k itself has MAX_IK)."""
+AIM_DRY_RUNS = 2
+"""Dry runs per aim point after the first (k itself has MAX_DRY_RUNS)."""
+
 _LOCAL = TargetFrame(np.zeros(3), np.eye(3))
 """T_k itself as a frame, so that `cutting_quaternion` returns orientations in T_k."""
 
@@ -142,6 +166,10 @@ class Approach:
     psi: float | None = None
     pre_cut: float = PRE_CUT
     max_turn: float = MAX_TURN
+    aim: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """The point the approach heads for, as an offset from k in T_k's axes (m): the goal region holds the tool
+    anywhere within delta of k, and where the hand cannot come in onto k itself it may still cut from a point
+    short of or beside it (`AIMS`). Policies observe the scene in `aim_frame(T_k, aim)`."""
 
     @cached_property
     def rolls(self) -> tuple[np.ndarray, ...]:
@@ -153,6 +181,12 @@ class Approach:
     def direction(self) -> np.ndarray:
         """Unit vector in T_k from k toward the pre-cut point (-z_tool of every roll)."""
         return -z_axis(self.rolls[0])
+
+
+def aim_frame(frame: TargetFrame, aim: tuple[float, float, float] | Approach) -> TargetFrame:
+    """`frame` (T_k) moved to an aim point (an offset in its axes, or an Approach's `aim`); same axes."""
+    offset = np.asarray(aim.aim if isinstance(aim, Approach) else aim, float)
+    return frame if not offset.any() else TargetFrame(frame.origin + frame.rotation @ offset, frame.rotation)
 
 
 def nearest_roll(q_local: np.ndarray, approach: Approach) -> int:
@@ -224,6 +258,10 @@ class Choice:
     cutting_configurations: tuple[np.ndarray, ...] = field(default=(), compare=False)
     """(dof,) configurations of the reachable candidates' cutting poses: valid, in the goal region, with a free
     straight-in segment from their pre-cut configuration (`auto`'s sampler starts its goal set with them)."""
+    alternatives: tuple[Approach, ...] = field(default=(), compare=False)
+    """The other approaches the choice would take, best first: the reachable candidates no dry run tried (by
+    cost), then those whose dry run failed (nearest to k first), then the fixed approach. Empty when nothing was
+    reachable. The RL planners' restarts go in along them (`service.agent.rollout`)."""
 
     @property
     def fallback(self) -> bool:
@@ -287,9 +325,57 @@ def _candidates(thetas: tuple[float, ...], tilts: tuple[float, ...]) -> tuple[li
     return params, np.array([cutting_quaternion(_LOCAL, theta, psi, tilt) for theta, tilt, psi in params])
 
 
+def _scored_candidates(world, frame: TargetFrame, aim: tuple[float, float, float], thetas, tilts, pre_cut: float,
+                       max_ik: int, late, proxy, obstacles
+                       ) -> tuple[list[tuple[float, Approach]], list[np.ndarray], int, int, int]:
+    """Part 1's clearance, reachability and transit for the candidates aimed at `frame`'s origin (`aim` from k)
+    -> (reachable candidates as (cost, Approach), cheapest first; their cutting configurations; poses checked;
+    poses clear; IK tried)."""
+    k = np.asarray(frame.origin, float)
+    start, rest = np.asarray(world.scene.start_joints, float), np.asarray(world.spec.rest, float)
+    poses, clear = 0, []
+    params, local = _candidates(tuple(thetas), tuple(tilts))
+    quats = quat_multiply(frame.quaternion, local)
+    backs = -quat_to_matrix(quats)[:, :, 2]
+    aim_cost = AIM_COST * float(np.linalg.norm(aim))
+    for (theta, tilt, psi), quat, back in zip(params, quats, backs):
+        if late():
+            break
+        poses += 1
+        penalty = 0.0
+        for s in (*STRAIGHT_IN, pre_cut):
+            near, inside = proxy.penetrations(k + s * back, quat, obstacles, (CLEAR_MARGIN, world.margin))
+            if inside > 0.0:
+                break
+            penalty += near
+        else:
+            cost = THETA_COST * (abs(theta) + abs(tilt)) + CLEAR_COST * penalty + aim_cost
+            clear.append((cost, Approach(theta, tilt, psi, pre_cut, aim=aim), quat, back))
+    # IK in rounds over the approach angles (each angle's cheapest pose, then its second, ...): a blocked
+    # arm rules out an angle's every roll at once, so trying one angle's rolls first would waste the budget
+    reachable, cuts, ik_tried = [], [], 0
+    for cost, approach, quat, back in _rounds(clear)[:max_ik]:
+        if len(reachable) >= MAX_REACHABLE or late():
+            break
+        ik_tried += 1
+        for seed in (start, rest):
+            pre = world.ik(k + pre_cut * back, quat, seed=seed)
+            if not pre.success or world.in_collision(pre.q):
+                continue
+            cut = world.ik(k, quat, seed=pre.q)
+            if (cut.success and world.is_cutting_pose(cut.q) and not world.in_collision(cut.q)
+                    and world.motion_free(pre.q, cut.q)):
+                reachable.append((cost + JOINT_COST * float(np.linalg.norm(pre.q - start)), approach))
+                cuts.append(cut.q)
+                break
+    scored = sorted(((cost + CLEAR_COST * _transit_penetration(world, frame, a, proxy, obstacles), a)
+                     for cost, a in reachable), key=lambda c: c[0])
+    return scored, cuts, poses, len(clear), ik_tried
+
+
 def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilts=TILTS,
                     pre_cut: float = PRE_CUT, max_dry_runs: int = MAX_DRY_RUNS, dry_steps: int = DRY_STEPS,
-                    deadline: float | None = None) -> Choice:
+                    deadline: float | None = None, aims=AIMS) -> Choice:
     """The approach of `world`'s scene (module docstring, part 1). Deterministic: no randomness is drawn.
 
     `deadline` (a `time.monotonic()` value): where it passes, the choice stops with what it has
@@ -299,79 +385,61 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
     def late() -> bool:
         return deadline is not None and time.monotonic() >= deadline
 
-    scene = world.scene
-    frame = frame or scene_frame(scene)
-    k = np.asarray(scene.k, float)
-    start, rest = np.asarray(scene.start_joints, float), np.asarray(world.spec.rest, float)
+    frame = frame or scene_frame(world.scene)
     proxy = hand_proxy(world)
     obstacles = frozenset(world.obstacle_bodies)
-    poses, clear = 0, []
-    params, local = _candidates(tuple(thetas), tuple(tilts))
-    quats = quat_multiply(frame.quaternion, local)
-    backs = -quat_to_matrix(quats)[:, :, 2]
-    try:
-        for (theta, tilt, psi), quat, back in zip(params, quats, backs):
+    poses = clear = ik_tried = reachable = dry_runs = 0
+    cuts: list[np.ndarray] = []
+    candidates: list[tuple[float, Approach]] = []
+    tried: dict[Approach, float] = {}
+    best, cut_short = None, False
+    fixed = Approach(pre_cut=pre_cut)
+    for n, direction in enumerate(aims):
+        if late() or (best is not None and best[0] <= world.goal.delta):
+            break
+        aim = tuple(AIM_FRACTION * world.goal.delta * float(x) for x in direction)
+        try:
+            scored, found, *counts = _scored_candidates(world, aim_frame(frame, aim), aim, thetas, tilts, pre_cut,
+                                                        MAX_IK if n == 0 else AIM_IK, late, proxy, obstacles)
+        finally:
+            proxy.park()
+        poses, clear, ik_tried = poses + counts[0], clear + counts[1], ik_tried + counts[2]
+        reachable += len(scored)
+        cuts += found
+        candidates += scored
+        if n == 0:
+            scored.append((math.nan, fixed))
+        # With nothing reachable the fixed approach is taken untried: it is one of the candidates (theta 0, no
+        # tilt), and its dry run reached the cutting pose on none of the 26 scenes without a reachable candidate
+        # among the first 100 of v2 `experience` and of v2 `train` (tuning splits), at a median 0.24 s of 0.71 s
+        # (README "auto", December 18 night)
+        for cost, approach in scored[:max_dry_runs if n == 0 else AIM_DRY_RUNS] if len(scored) > 1 or n else ():
             if late():
                 break
-            poses += 1
-            penalty = 0.0
-            for s in (*STRAIGHT_IN, pre_cut):
-                near, inside = proxy.penetrations(k + s * back, quat, obstacles, (CLEAR_MARGIN, world.margin))
-                if inside > 0.0:
-                    break
-                penalty += near
-            else:
-                cost = THETA_COST * (abs(theta) + abs(tilt)) + CLEAR_COST * penalty
-                clear.append((cost, Approach(theta, tilt, psi, pre_cut), quat, back))
-        # IK in rounds over the approach angles (each angle's cheapest pose, then its second, ...): a blocked
-        # arm rules out an angle's every roll at once, so trying one angle's rolls first would waste the budget
-        order = _rounds(clear)
-        reachable, cuts, ik_tried = [], [], 0
-        for cost, approach, quat, back in order[:MAX_IK]:
-            if len(reachable) >= MAX_REACHABLE or late():
+            dry_runs += 1
+            d, plan = _dry_run(world, aim_frame(frame, approach.aim), approach, dry_steps,
+                               math.inf if deadline is None else max(0.0, deadline - time.monotonic()))
+            tried[approach] = d
+            if best is None or d < best[0]:
+                best = (d, cost, approach, plan)
+            if d <= world.goal.delta:
                 break
-            ik_tried += 1
-            for seed in (start, rest):
-                pre = world.ik(k + pre_cut * back, quat, seed=seed)
-                if not pre.success or world.in_collision(pre.q):
-                    continue
-                cut = world.ik(k, quat, seed=pre.q)
-                if (cut.success and world.is_cutting_pose(cut.q) and not world.in_collision(cut.q)
-                        and world.motion_free(pre.q, cut.q)):
-                    reachable.append((cost + JOINT_COST * float(np.linalg.norm(pre.q - start)), approach))
-                    cuts.append(cut.q)
-                    break
-        scored = sorted(((cost + CLEAR_COST * _transit_penetration(world, frame, a, proxy, obstacles), a)
-                         for cost, a in reachable), key=lambda c: c[0])
-    finally:
-        proxy.park()
-    scored.append((math.nan, Approach(pre_cut=pre_cut)))
-    best, dry_runs, cut_short = None, 0, False
-    # With nothing reachable the fixed approach is taken untried: it is one of the candidates (theta 0, no tilt),
-    # and its dry run reached the cutting pose on none of the 26 scenes without a reachable candidate among the
-    # first 100 of v2 `experience` and of v2 `train` (tuning splits), at a median 0.24 s of 0.71 s (README
-    # "auto", December 18 night)
-    for cost, approach in scored[:max_dry_runs] if len(scored) > 1 else ():
-        if late():
-            break
-        dry_runs += 1
-        d, plan = _dry_run(world, frame, approach, dry_steps,
-                           math.inf if deadline is None else max(0.0, deadline - time.monotonic()))
-        if best is None or d < best[0]:
-            best = (d, cost, approach, plan)
-        if d <= world.goal.delta:
-            break
-        if plan.failure is Failure.timeout:  # the rollout stopped before its slowest step would pass the deadline
-            cut_short = True
+            if plan.failure is Failure.timeout:  # the rollout stopped before its slowest step would pass the deadline
+                cut_short = True
+                break
+        if cut_short:
             break
     truncated = cut_short or late()
     # no dry run made (nothing reachable, or a deadline before the first): the cheapest candidate, which the
     # first dry run would have tried
-    _, cost, approach, plan = best if best is not None else (math.inf, *scored[0], None)
-    return Choice(approach, poses, len(clear), ik_tried, len(reachable), dry_runs, float(cost),
+    _, cost, approach, plan = best if best is not None else (math.inf, *(candidates or [(math.nan, fixed)])[0], None)
+    order = dict.fromkeys([a for _, a in sorted(candidates, key=lambda c: c[0]) if a not in tried]
+                          + sorted(tried, key=tried.__getitem__) + [fixed])
+    alternatives = [a for a in order if a != approach] if candidates else []
+    return Choice(approach, poses, clear, ik_tried, reachable, dry_runs, float(cost),
                   time.perf_counter() - t0, truncated,
                   None if plan is None else np.asarray(plan.joint_path, float), bool(plan and plan.success),
-                  tuple(cuts))
+                  tuple(cuts), tuple(alternatives))
 
 
 # -- as a planner's chooser, and the sanity check -------------------------------------------------------------
@@ -379,7 +447,7 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
 class DemonstratorChooser:
     """A `service.agent.rollout` chooser running the scripted policy: the approach is chosen at the plan's first
     step (`choose_approach`, or the fixed `Approach()` when `choose` is False; kept in `choice`), its time
-    reported as the chooser's."""
+    reported as the chooser's. The step rule reads the observation in the approach's aim frame."""
 
     def __init__(self, choose: bool = True):
         self.choose = choose
@@ -390,12 +458,16 @@ class DemonstratorChooser:
         return self.choice.approach if self.choice else Approach()
 
     def __call__(self, ctx):
+        from service.agent.observation import observe
         from service.agent.rollout import StepDecision
 
         t = time.perf_counter()
         if ctx.step == 0:
             self.choice = choose_approach(ctx.world, ctx.frame) if self.choose else None
-        action = scripted_action(ctx.obs, self.approach)
+        obs = ctx.obs
+        if any(self.approach.aim):
+            obs = observe(ctx.world, ctx.q, bool(ctx.obs[COLLISION] > 0.5), aim_frame(ctx.frame, self.approach))
+        action = scripted_action(obs, self.approach)
         ctx.timing["policy"] = ctx.timing.get("policy", 0.0) + time.perf_counter() - t
         return StepDecision(action, "policy")
 

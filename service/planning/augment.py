@@ -52,18 +52,15 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any, Sequence
-
-import numpy as np
+from typing import Any
 
 from service.agent.rollout import (MAX_STEPS, PATIENCE, RESTARTS, PolicyRollout, StepContext, StepDecision,
                                    check_restarts)
+from service.agent.scripted import AIMS
 from service.experience.experience import Experience
 from service.fusion.reconstruct import FusionParams, reconstruct_action
 from service.scene.models import PlanResult, Scene
-from service.sim.checker import tool_path_length
-from service.sim.shortcut import shortcut_tool_path
-from service.sim.world import World
+from service.sim.shortcut import SMOOTH_RESERVE_S, shortcut_result
 
 DEFAULT_GATE: float | None = None
 """Similarity below which no reconstruction is done; None: off (see module docstring and bench/README)."""
@@ -71,30 +68,6 @@ DEFAULT_GATE: float | None = None
 DEFAULT_SMOOTH = True
 """Shortcut a successful plan's joint path within the budget left (`shortcut_result`), as the OMPL baselines
 simplify theirs; the raw rollout's length stays in details["smoothing"]["raw_path_length_m"]."""
-
-SMOOTH_RESERVE_S = 0.02
-"""Budget (s) left untouched by path shortcutting, for the caller's bookkeeping."""
-
-
-def shortcut_result(result: PlanResult, world: World, deadline: float, *, goals: Sequence[np.ndarray] = (),
-                    rng: np.random.Generator | None = None, patience: int = 0) -> None:
-    """Shortcut a successful plan's joint path in place (`service.sim.shortcut.shortcut_tool_path`: the greedy
-    pass; with `goals` (valid cutting configurations) goal switching, with `patience` > 0 partial shortcuts) where
-    that shortens its tool path; details["smoothing"] keeps the raw path's length and waypoint count,
-    timing["smoothing"] the time taken."""
-    short = shortcut_tool_path(world, result.joint_path, deadline, goals=goals, rng=rng, patience=patience)
-    info = {"raw_path_length_m": float(result.path_length_m), "raw_waypoints": len(result.joint_path),
-            "waypoints": len(short.joint_path), "segments_tried": sum(short.tried.values()),
-            "accepted": short.accepted, "seconds": short.seconds}
-    if sum(short.accepted.values()):
-        length = tool_path_length(world, short.joint_path)
-        if length < float(result.path_length_m):
-            result.joint_path = short.joint_path.tolist()
-            result.tool_path = [world.fk(q).as_list() for q in short.joint_path]
-            result.path_length_m = length
-    result.timing["smoothing"] = short.seconds
-    result.details["smoothing"] = info
-
 
 class AugmentChooser:
     """Per-step chooser (`service.planning.policy` protocol) of the augment agent for one experience.
@@ -137,14 +110,18 @@ class AugmentPlanner:
 
     similarity_gate: module docstring; params / overrides: `FusionParams` (tau, epsilon, max_step_s); smooth:
     shortcut a successful path (module docstring); restarts: rollouts after a failed one, sampling the actor at
-    every step (`service.agent.rollout`; `auto` runs none, its later stages take over)."""
+    every step (`service.agent.rollout`; `auto` runs none, its later stages take over), along the approach choice's
+    alternatives where `switch_approach`; offset_aims: aim points beside k (`service.agent.scripted.AIMS`; off: k
+    alone)."""
 
     name = "augment"
 
     def __init__(self, similarity_gate: float | None = DEFAULT_GATE, max_steps: int = MAX_STEPS,
                  patience: int = PATIENCE, params: FusionParams | None = None, smooth: bool = DEFAULT_SMOOTH,
-                 restarts: int = RESTARTS, **overrides: Any):
+                 restarts: int = RESTARTS, switch_approach: bool = True, offset_aims: bool = True, **overrides: Any):
         self.restarts = check_restarts(restarts)
+        self.switch_approach = bool(switch_approach)
+        self.aims = AIMS if offset_aims else AIMS[:1]
         self.similarity_gate = None if similarity_gate is None else float(similarity_gate)
         self.max_steps, self.patience = int(max_steps), int(patience)
         self.smooth = bool(smooth)
@@ -178,7 +155,8 @@ class AugmentPlanner:
         rollout = PolicyRollout(chooser, self.name, self.max_steps, self.patience,
                                 obs_extension=context.policy().obs_extension)
         world = context.world(scene)
-        result = rollout.run(scene, world, max(0.0, deadline - time.monotonic()), seed, restarts=self.restarts)
+        result = rollout.run(scene, world, max(0.0, deadline - time.monotonic()), seed, restarts=self.restarts,
+                             switch_approach=self.switch_approach, aims=self.aims)
         if result.success and self.smooth:
             shortcut_result(result, world, deadline - SMOOTH_RESERVE_S)
         result.planning_time_s = time.monotonic() - t0

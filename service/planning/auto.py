@@ -52,9 +52,10 @@ import numpy as np
 
 from service.agent.extension import chosen
 from service.baselines.ompl_planners import EXPERIENCE_GOALS, OmplPlanner
-from service.planning.augment import SMOOTH_RESERVE_S, AugmentPlanner, shortcut_result
+from service.planning.augment import AugmentPlanner
 from service.scene.models import PlanResult, Scene
 from service.sim.checker import tool_path_length
+from service.sim.shortcut import SMOOTH_RESERVE_S, shortcut_result
 
 AUGMENT_SHARE = 0.6
 """Share of the budget the choice and the augment agent may use together. On a fast machine it rarely bound (the

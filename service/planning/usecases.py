@@ -246,7 +246,7 @@ def step(task: StepTask) -> dict[str, Any]:
     frame. A `last_status` of "collision" or "invalid_ik" (the previous answer's `status`) makes the step what
     a rollout does after a rejected move: the collision flag of the observation set after a collision, and a
     seeded sample of the policy instead of its deterministic action (which would be rejected again)."""
-    from service.agent.extension import scene_extension
+    from service.agent.extension import scene_view
     from service.agent.observation import GAMMA, LAMBDA, action_to_world, observe
     from service.agent.rollout import PolicyRollout, StepContext
     from service.scene.frames import scene_frame
@@ -279,8 +279,8 @@ def step(task: StepTask) -> dict[str, Any]:
                 "rejections": 0, "in_risk_cell": False, "done": True, "success": True, "status": "valid",
                 "experience": experience_ref, "timing": _step_timing(measured, context, task)}
     last = ExecStatus(task.last_status) if task.last_status else None
-    extra = scene_extension(context.policy().obs_extension, world, frame, task.deadline)
-    obs = observe(world, q, last is ExecStatus.collision, frame, extra)
+    extra, obs_frame = scene_view(context.policy().obs_extension, world, frame, task.deadline)
+    obs = observe(world, q, last is ExecStatus.collision, obs_frame, extra)
     ctx = StepContext(world, frame, q, obs, rng, 0, last, task.deadline, context.timing)
     decision, ex = PolicyRollout(chooser, task.planner).step(ctx)
     q_next = np.asarray(ex.q, float) if ex.valid else q

@@ -29,6 +29,8 @@ from typing import Sequence
 
 import numpy as np
 
+from service.scene.models import PlanResult
+from service.sim.checker import tool_path_length
 from service.sim.kinematics import tool_chain
 from service.sim.world import MOTION_RESOLUTION, World, interpolate
 
@@ -190,3 +192,27 @@ def shortcut_tool_path(world: World, joint_path: Sequence[Sequence[float]], dead
     q = np.array([p.q[k] for k in keep])
     return ShortcutResult(joint_path=q, length_m=p.total, raw_length_m=raw, tried=tried, accepted=accepted,
                           seconds=time.monotonic() - t0)
+
+
+SMOOTH_RESERVE_S = 0.02
+"""Budget (s) left untouched by path shortcutting, for the caller's bookkeeping."""
+
+
+def shortcut_result(result: PlanResult, world: World, deadline: float, *, goals: Sequence[np.ndarray] = (),
+                    rng: np.random.Generator | None = None, patience: int = 0) -> None:
+    """Shortcut a successful plan's joint path in place (`shortcut_tool_path`: the greedy
+    pass; with `goals` (valid cutting configurations) goal switching, with `patience` > 0 partial shortcuts) where
+    that shortens its tool path; details["smoothing"] keeps the raw path's length and waypoint count,
+    timing["smoothing"] the time taken."""
+    short = shortcut_tool_path(world, result.joint_path, deadline, goals=goals, rng=rng, patience=patience)
+    info = {"raw_path_length_m": float(result.path_length_m), "raw_waypoints": len(result.joint_path),
+            "waypoints": len(short.joint_path), "segments_tried": sum(short.tried.values()),
+            "accepted": short.accepted, "seconds": short.seconds}
+    if sum(short.accepted.values()):
+        length = tool_path_length(world, short.joint_path)
+        if length < float(result.path_length_m):
+            result.joint_path = short.joint_path.tolist()
+            result.tool_path = [world.fk(q).as_list() for q in short.joint_path]
+            result.path_length_m = length
+    result.timing["smoothing"] = short.seconds
+    result.details["smoothing"] = info

@@ -149,7 +149,9 @@ def test_seeded_reset_and_step_are_deterministic(scene, generated):
 
 @pytest.mark.parametrize("kind", ["fan", "approach"])
 def test_an_extension_extends_the_observation_without_changing_the_first_20(scene, env, kind):
-    from service.agent.extension import scene_extension
+    """Besides the appended values only the tool position may differ, and only where the approach's aim point is
+    not k (tests/test_aims.py observes one that is not)."""
+    from service.agent.extension import scene_view
     from service.scene.frames import scene_frame
 
     ext_env = PickEnv([scene], seed=0, max_steps=50, obs_extension=kind)
@@ -157,10 +159,13 @@ def test_an_extension_extends_the_observation_without_changing_the_first_20(scen
         a, _ = env.reset(seed=3)
         b, _ = ext_env.reset(seed=3)
         assert b.shape == (ob.obs_dim(kind),) and ext_env.observation_space.contains(b)
-        expected = scene_extension(kind, ext_env.world, scene_frame(scene))
+        expected, obs_frame = scene_view(kind, ext_env.world, scene_frame(scene))
+        same = np.ones(ob.OBS_DIM, bool)
+        if not np.array_equal(obs_frame.origin, scene_frame(scene).origin):
+            same[ob.POS] = False
         rng = np.random.default_rng(1)
         for _ in range(5):
-            assert np.array_equal(a, b[: ob.OBS_DIM]) and np.array_equal(b[ob.OBS_DIM:], expected)
+            assert np.array_equal(a[same], b[: ob.OBS_DIM][same]) and np.array_equal(b[ob.OBS_DIM:], expected)
             action = rng.uniform(-1, 1, 7).astype(np.float32)
             a, *_ = env.step(action)
             b, *_ = ext_env.step(action)

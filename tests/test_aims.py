@@ -12,6 +12,7 @@ import pytest
 from service.agent.env import PickEnv
 from service.agent.extension import chosen, forget_choices, scene_view, scene_views
 from service.agent.observation import POS, POS_SCALE, observe
+from service.agent.rollout import PolicyRollout, policy_chooser
 from service.agent.scripted import AIM_FRACTION, AIMS, Approach, aim_frame, choose_approach
 from service.planning.context import PlanContext
 from service.planning.policy import OriginalPlanner
@@ -82,14 +83,32 @@ def test_the_original_agent_cuts_from_the_aim_point_where_k_is_blocked(blocked):
 
 
 def test_restarts_go_in_along_the_alternatives():
-    scene = _scene("train", "train-0012")  # its first rollout is refused against an obstacle
+    """Each restart observes the next alternative approach (its extension, from its aim point); the planner records
+    which (`details.attempts[i]["approach"]`)."""
+    scene = _scene("train", "train-0012")  # its first rollouts are refused against an obstacle
     context = PlanContext.local()
+    actor = context.policy()
     forget_choices()
-    plan = OriginalPlanner(restarts=2).plan(scene, budget_s=BUDGET, seed=0, context=context)
-    alternatives = chosen(context.world(scene)).alternatives
+    world = context.world(scene)
+    frame = scene_frame(scene)
+    alternatives = chosen(world, frame).alternatives
+    assert len(alternatives) >= 2
+    views = scene_views("approach", world, frame, n=3)
+    first_obs: dict[int, np.ndarray] = {}
+
+    def choose(ctx):
+        first_obs.setdefault(ctx.attempt, ctx.obs.copy())
+        return policy_chooser(actor)(ctx)
+
+    plan = PolicyRollout(choose, "original", obs_extension=actor.obs_extension).run(
+        scene, world, BUDGET, seed=0, restarts=2)
     attempts = plan.details["attempts"]
     assert len(attempts) >= 2 and attempts[0]["failure"] is not None
-    assert [a["approach"] for a in attempts] == [i % (1 + min(2, len(alternatives))) for i in range(len(attempts))]
+    assert [a["approach"] for a in attempts] == list(range(len(attempts)))
+    q0 = np.asarray(scene.start_joints, float)
+    for i, obs in first_obs.items():
+        np.testing.assert_array_equal(obs, observe(world, q0, False, views[i].frame, views[i].extra))
+    assert not np.array_equal(first_obs[0][20:], first_obs[1][20:])  # another approach, not the same one again
     forget_choices()
     same = OriginalPlanner(restarts=2, switch_approach=False).plan(scene, budget_s=BUDGET, seed=0, context=context)
     assert {a["approach"] for a in same.details["attempts"]} == {0}

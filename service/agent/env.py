@@ -1,7 +1,8 @@
 """Gymnasium environment of the original agent: one picking scene per episode (paper §3.2).
 
 Observation and action: `service.agent.observation` (20-D, longer with a per-scene extension,
-`obs_extension`: `service.agent.extension`; 7-D action; both in the target frame T_k).
+`obs_extension`: `service.agent.extension`; 7-D action; both in the target frame T_k, the observed tool position
+relative to the chosen approach's aim point with the "approach" extension, `PickEnv.view_for`).
 
 Reward (method decisions §2): the paper's five terms of `service.sim.reward`, all penalties, with
 lambda_1..3 = 1/3 and the distance normalised by D_NORM = 0.1 m, computed at the state after the step:

@@ -57,9 +57,9 @@ def chosen(world, frame: TargetFrame | None = None, deadline: float | None = Non
     return hit
 
 
-def chosen_approach(world, frame: TargetFrame | None = None, deadline: float | None = None) -> Approach:
-    """The approach of `chosen(world, frame, deadline)`."""
-    return chosen(world, frame, deadline).approach
+def chosen_approach(world, frame: TargetFrame | None = None, deadline: float | None = None, aims=AIMS) -> Approach:
+    """The approach of `chosen(world, frame, deadline, aims)`."""
+    return chosen(world, frame, deadline, aims).approach
 
 
 def forget_choices() -> None:
@@ -77,6 +77,7 @@ def scene_extension(kind: str, world, frame: TargetFrame, deadline: float | None
         return None
     if kind == "fan":
         return fan_features(world.scene, frame)
+    # the extension alone: an actor observes it from the approach's aim point (`scene_view` gives both)
     approach = chosen_approach(world, frame, deadline)
     return approach_features(approach.direction, approach.rolls[0])
 

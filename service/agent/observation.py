@@ -9,7 +9,9 @@ Observation (20,) float32, every component in [-1, 1]:
 index       size  content
 ==========  ====  ==========================================================================================
 0:7         7     joint angles, 2 (q - lower) / (upper - lower) - 1 (robot limits)
-7:10        3     tool position in T_k divided by POS_SCALE (= -(vector to k) / POS_SCALE), clipped to [-1, 1]
+7:10        3     tool position in T_k divided by POS_SCALE (= -(vector to k) / POS_SCALE), clipped to [-1, 1];
+                  with the "approach" extension relative to the chosen approach's aim point (T_k moved by
+                  `scripted.Approach.aim`, same axes; `extension.scene_view`)
 10:14       4     tool quaternion in T_k, scalar-last, sign fixed so that w >= 0 (q and -q are one rotation)
 14          1     d: tanh(|p - k| / D_NORM) (fine resolution near k; D_NORM as in the reward)
 15          1     alpha: (alpha - pi/2) / (pi/2), alpha = angle(z_tool, v_b1); 0 is the ideal cutting angle
@@ -114,7 +116,8 @@ def observe(world, q: np.ndarray, collision: bool, frame: TargetFrame | None = N
     """The observation at configuration q of `world`'s scene (table in the module docstring): (20,), or
     (20 + len(extra),) when `extra` (the scene's extension, `service.agent.extension.scene_extension`) is given.
 
-    `frame` may be passed to skip recomputing T_k (it is `scene_frame(world.scene)`).
+    `frame`: the frame the tool pose is observed in, T_k (`scene_frame(world.scene)`, the default) or, with the
+    "approach" extension, T_k moved to the aim point (`extension.scene_view`); d and alpha are always to k and v_b1.
     """
     from service.scene.frames import scene_frame
 

@@ -29,8 +29,9 @@ but building the result follows the loop.
 Restarts (`run(..., restarts=n)`): a rollout that failed (not out of time) is followed by up to n more from
 `scene.start_joints`, in the same planning World and budget, each drawing *every* action from the actor's Gaussian
 (`ctx.attempt > 0`; seeded by (seed, attempt)) and, where the actor observes the approach choice
-(`switch_approach`), going in along the choice's next alternative (`Choice.alternatives`; when they run out, along
-the chosen approach again); the first that reaches is the plan. They cost no extra choice: the
+(`switch_approach`), going in along the choice's next alternative (`Choice.alternatives`; with fewer alternatives
+than restarts the rollouts cycle through the chosen approach and its alternatives again); the first that reaches is
+the plan. They cost no extra choice: the
 scene's extension is computed once per plan, and the slowest-step rule carries over from one rollout to the next.
 A restart is begun only if the longest rollout so far would still end before the deadline: one that could not
 finish would only spend the budget (a failed plan would then always take all of it), at the price of a restart

@@ -69,7 +69,7 @@ from torch import nn
 from service.agent.observation import ACT_DIM, OBS_DIM, obs_dim
 from service.agent.policy import Actor, ActorPolicy, save_actor
 from service.agent.extension import chosen_approach
-from service.agent.scripted import Approach, scripted_action
+from service.agent.scripted import AIMS, Approach, scripted_action
 
 
 @dataclass
@@ -257,8 +257,10 @@ def _worker(rank: int, conn, scenes_dir: str, seed: int, max_steps: int, approac
 
     def approach() -> Approach:
         if env.scene.id not in approaches:
-            # the same (memoised) choice as the "approach" extension's; its dry runs are DRY_STEPS long
-            approaches[env.scene.id] = chosen_approach(env.world, env.frame) if approach_choice else Approach()
+            # the same (memoised) choice as the "approach" extension's; its dry runs are DRY_STEPS long. Without
+            # that extension the observation is taken in T_k and cannot say where an aim point is: aim at k only
+            aims = AIMS if obs_extension == "approach" else AIMS[:1]
+            approaches[env.scene.id] = chosen_approach(env.world, env.frame, aims=aims) if approach_choice else Approach()
         return approaches[env.scene.id]
 
     def expert(o: np.ndarray) -> np.ndarray:

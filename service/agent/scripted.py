@@ -179,7 +179,8 @@ class Approach:
 
     @cached_property
     def direction(self) -> np.ndarray:
-        """Unit vector in T_k from k toward the pre-cut point (-z_tool of every roll)."""
+        """Unit vector in T_k's axes from the aim point (k itself where `aim` is zero) toward the pre-cut point
+        (-z_tool of every roll)."""
         return -z_axis(self.rolls[0])
 
 
@@ -195,7 +196,8 @@ def nearest_roll(q_local: np.ndarray, approach: Approach) -> int:
 
 
 def waypoint(p: np.ndarray, aligned: bool, approach: Approach) -> np.ndarray:
-    """Where to head from tool position p (T_k): k itself once inside the approach cone, else the pre-cut point."""
+    """Where to head from tool position p (in the observation's frame, whose origin is the aim point): the aim point
+    itself once inside the approach cone, else the pre-cut point."""
     along = float(p @ approach.direction)
     lateral = float(np.linalg.norm(p - along * approach.direction))
     if aligned and along > -0.005 and lateral <= CONE * max(along, 0.0) + CONE_R:
@@ -260,8 +262,9 @@ class Choice:
     straight-in segment from their pre-cut configuration (`auto`'s sampler starts its goal set with them)."""
     alternatives: tuple[Approach, ...] = field(default=(), compare=False)
     """The other approaches the choice would take, best first: the reachable candidates no dry run tried (by
-    cost), then those whose dry run failed (nearest to k first), then the fixed approach. Empty when nothing was
-    reachable. The RL planners' restarts go in along them (`service.agent.rollout`)."""
+    cost), then those whose dry run failed (nearest to k first; the fixed approach among them if it was tried),
+    then the fixed approach if it was not. Empty when nothing was reachable. The RL planners' restarts go in along
+    them (`service.agent.rollout`)."""
 
     @property
     def fallback(self) -> bool:
@@ -409,10 +412,10 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
         candidates += scored
         if n == 0:
             scored.append((math.nan, fixed))
-        # With nothing reachable the fixed approach is taken untried: it is one of the candidates (theta 0, no
-        # tilt), and its dry run reached the cutting pose on none of the 26 scenes without a reachable candidate
-        # among the first 100 of v2 `experience` and of v2 `train` (tuning splits), at a median 0.24 s of 0.71 s
-        # (README "auto", December 18 night)
+        # With nothing reachable at k the fixed approach is not dry-run (at any aim point, it is taken untried):
+        # it is one of the candidates (theta 0, no tilt), and its dry run reached the cutting pose on none of the
+        # 26 scenes without a reachable candidate among the first 100 of v2 `experience` and of v2 `train` (tuning
+        # splits), at a median 0.24 s of 0.71 s (README "auto", December 18 night)
         for cost, approach in scored[:max_dry_runs if n == 0 else AIM_DRY_RUNS] if len(scored) > 1 or n else ():
             if late():
                 break
@@ -429,7 +432,8 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
                 break
         if cut_short:
             break
-    truncated = cut_short or late()
+    # a dry run that reached is what an unhurried choice would also have taken, however late it ended
+    truncated = cut_short or (late() and not (best is not None and best[3].success))
     # no dry run made (nothing reachable, or a deadline before the first): the cheapest candidate, which the
     # first dry run would have tried
     _, cost, approach, plan = best if best is not None else (math.inf, *(candidates or [(math.nan, fixed)])[0], None)

@@ -20,7 +20,7 @@ Within one budget:
    the deadline), from `start_joints` *and from every configuration of the executed moves*: the agent's where it
    ran, else the dry run's (`start_path`: a search rooted where the motion got stuck, often a straight motion to
    a cutting pose, keeps that part of it). The goal set starts with the choice's cutting configurations (its
-   reachable candidates': valid, with a free straight-in; up to 12, so they may fill the 8 goals), then, as `ompl:aorrtc+experience`, cutting poses
+   reachable candidates': valid, with a free straight-in; up to 12 per aim point, so they may fill the 8 goals), then, as `ompl:aorrtc+experience`, cutting poses
    drawn from the retrieved experience's pose GMMs of k's cell, IK-solved and validated, then the usual sampling
    of the goal region. The first solution is shortened for the tool path (`service.sim.shortcut`: greedy
    shortcuts, a switch to another configuration of the goal set, partial shortcuts) for at most

@@ -78,8 +78,7 @@ def scene_extension(kind: str, world, frame: TargetFrame, deadline: float | None
     if kind == "fan":
         return fan_features(world.scene, frame)
     # the extension alone: an actor observes it from the approach's aim point (`scene_view` gives both)
-    approach = chosen_approach(world, frame, deadline)
-    return approach_features(approach.direction, approach.rolls[0])
+    return scene_view(kind, world, frame, deadline).extra
 
 
 class View(NamedTuple):

@@ -22,9 +22,9 @@ move from it without executing again; otherwise the rollout executes `decision.a
 `World.execute(q, dp, q_target, LAMBDA, GAMMA)` at the World's collision margin. `PolicyRollout.step` does
 one decide-and-execute step and is what a stateless `/v1/step` needs; `PolicyRollout.run` is the whole loop.
 
-Budget: the approach choice may take CHOICE_SHARE of it (it then stops with what it has); a step is begun only if the slowest step so far would still end before the deadline (else the
-plan stops with `timeout` and the path so far); the path length is accumulated step by step, so nothing
-but building the result follows the loop.
+Budget: the approach choice may take CHOICE_SHARE of it (it then stops with what it has); a step is begun only
+if the slowest step so far would still end before the deadline (else the plan stops with `timeout` and the path so
+far); the path length is accumulated step by step, so nothing but building the result follows the loop.
 
 Restarts (`run(..., restarts=n)`): a rollout that failed (not out of time) is followed by up to n more from
 `scene.start_joints`, in the same planning World and budget, each drawing *every* action from the actor's Gaussian
@@ -157,7 +157,7 @@ class PolicyRollout:
         restarts = check_restarts(restarts)
         frame = frame or scene_frame(scene)
         t_ext = time.monotonic()
-        views = scene_views(self.obs_extension, world, frame, min(deadline, t0 + CHOICE_SHARE * float(budget_s)),
+        views = scene_views(self.obs_extension, world, frame, t0 + CHOICE_SHARE * float(budget_s),
                             1 + restarts if switch_approach else 1, aims)
         timing["extension"] = time.monotonic() - t_ext
         result, attempts, longest, slowest = None, [], 0.0, 0.0

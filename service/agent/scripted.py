@@ -391,7 +391,7 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
     frame = frame or scene_frame(world.scene)
     proxy = hand_proxy(world)
     obstacles = frozenset(world.obstacle_bodies)
-    poses = clear = ik_tried = reachable = dry_runs = 0
+    poses = clear = ik_tried = dry_runs = 0
     cuts: list[np.ndarray] = []
     candidates: list[tuple[float, Approach]] = []
     tried: dict[Approach, float] = {}
@@ -401,13 +401,13 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
         if late() or (best is not None and best[0] <= world.goal.delta):
             break
         aim = tuple(AIM_FRACTION * world.goal.delta * float(x) for x in direction)
+        aimed = aim_frame(frame, aim)  # every approach of this pass aims here, the fixed one (at k) included
         try:
-            scored, found, *counts = _scored_candidates(world, aim_frame(frame, aim), aim, thetas, tilts, pre_cut,
+            scored, found, *counts = _scored_candidates(world, aimed, aim, thetas, tilts, pre_cut,
                                                         MAX_IK if n == 0 else AIM_IK, late, proxy, obstacles)
         finally:
             proxy.park()
         poses, clear, ik_tried = poses + counts[0], clear + counts[1], ik_tried + counts[2]
-        reachable += len(scored)
         cuts += found
         candidates += scored
         if n == 0:
@@ -420,7 +420,7 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
             if late():
                 break
             dry_runs += 1
-            d, plan = _dry_run(world, aim_frame(frame, approach.aim), approach, dry_steps,
+            d, plan = _dry_run(world, aimed, approach, dry_steps,
                                math.inf if deadline is None else max(0.0, deadline - time.monotonic()))
             tried[approach] = d
             if best is None or d < best[0]:
@@ -440,7 +440,7 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
     order = dict.fromkeys([a for _, a in sorted(candidates, key=lambda c: c[0]) if a not in tried]
                           + sorted(tried, key=tried.__getitem__) + [fixed])
     alternatives = [a for a in order if a != approach] if candidates else []
-    return Choice(approach, poses, clear, ik_tried, reachable, dry_runs, float(cost),
+    return Choice(approach, poses, clear, ik_tried, len(candidates), dry_runs, float(cost),
                   time.perf_counter() - t0, truncated,
                   None if plan is None else np.asarray(plan.joint_path, float), bool(plan and plan.success),
                   tuple(cuts), tuple(alternatives))

@@ -112,3 +112,15 @@ def test_restarts_go_in_along_the_alternatives():
     forget_choices()
     same = OriginalPlanner(restarts=2, switch_approach=False).plan(scene, budget_s=BUDGET, seed=0, context=context)
     assert {a["approach"] for a in same.details["attempts"]} == {0}
+
+
+def test_the_choice_goes_on_past_a_dry_run_that_ends_near_k_without_reaching():
+    """A dry run that ends within delta of k but outside the cutting orientation has not reached: the choice tries
+    the next candidate (until December 21 midnight it stopped there and took the near miss)."""
+    # v2 test-complex-0043 (a regression case, nothing is tuned on it): the second dry run ends 9.9 mm from k
+    # without the cutting orientation, the third reaches; no tuning-split scene has such a dry run
+    scene = _scene("test-complex", "test-complex-0043")
+    with PLANNING.build(scene) as world:
+        choice = choose_approach(world)
+    assert choice.reached and choice.dry_runs >= 3
+    assert check_plan(scene, choice.dry_path.tolist()).success

@@ -398,7 +398,7 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
     best, cut_short = None, False
     fixed = Approach(pre_cut=pre_cut)
     for n, direction in enumerate(aims):
-        if late() or (best is not None and best[0] <= world.goal.delta):
+        if late() or (best is not None and best[3].success):
             break
         aim = tuple(AIM_FRACTION * world.goal.delta * float(x) for x in direction)
         aimed = aim_frame(frame, aim)  # every approach of this pass aims here, the fixed one (at k) included
@@ -425,7 +425,7 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
             tried[approach] = d
             if best is None or d < best[0]:
                 best = (d, cost, approach, plan)
-            if d <= world.goal.delta:
+            if plan.success:
                 break
             if plan.failure is Failure.timeout:  # the rollout stopped before its slowest step would pass the deadline
                 cut_short = True

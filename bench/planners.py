@@ -34,7 +34,9 @@ success flag is recorded but never counted. Output, under --out (default `runs/b
 
 A planner is named by its registry name, optionally with constructor options in brackets, so that variants run in
 the same command (an ablation): `--planners 'original[restarts=0],original'` (values read as JSON, else as strings;
-a result's `planner` is the whole spec).
+a result's `planner` is the whole spec). One option is the harness's, not the planner's: `model=PATH` gives that
+planner's context another actor than `--model`, so that two actors are compared in one command, under one load
+(`--planners 'augment,augment[model=models/actor-v2-pool.pt]'`); each record keeps the actor it ran with.
 
 Quantiles are NumPy's default (linear interpolation between order statistics).
 """
@@ -246,9 +248,9 @@ _worker: dict[str, Any] = {}
 """This worker process's WorldProvider, experience base, actor path and planners (set by `_init_worker`)."""
 
 
-def _context(scene_id: str | None = None):
-    """A fresh context (one retrieval per plan); with leave-one-out, over the base without `scene_id`'s own
-    experiences (built once per scene and worker)."""
+def _context(scene_id: str | None = None, model: str | None = None):
+    """A fresh context (one retrieval per plan) with the actor at `model` (default the worker's `--model`); with
+    leave-one-out, over the base without `scene_id`'s own experiences (built once per scene and worker)."""
     from service.planning.context import ExperienceBase, PlanContext
 
     base = _worker["base"]
@@ -257,7 +259,7 @@ def _context(scene_id: str | None = None):
             _worker["bases"][scene_id] = ExperienceBase.from_experiences(
                 base.load(i) for i, source in base.scene_of.items() if source != scene_id)
         base = _worker["bases"][scene_id]
-    return PlanContext.local(_worker["model"], base, worlds=_worker["worlds"])
+    return PlanContext.local(model or _worker["model"], base, worlds=_worker["worlds"])
 
 
 def parse_planners(text: str) -> list[str]:
@@ -291,6 +293,18 @@ def planner_spec(spec: str) -> tuple[str, dict[str, Any]]:
     return name.strip(), options
 
 
+HARNESS_OPTIONS = ("model",)
+"""Spec options the harness takes for itself (module docstring) instead of passing them to the planner."""
+
+
+def planner_options(spec: str) -> tuple[str, dict[str, Any], str | None]:
+    """`planner_spec(spec)` with the harness's options taken out -> (name, the planner's options, the spec's
+    `model` or None)."""
+    name, options = planner_spec(spec)
+    model = options.pop("model", None)
+    return name, options, None if model is None else str(model)
+
+
 def _init_worker(warm_scene: str, specs: list[str], margin: float, model: str, base: str | None,
                  leave_one_out: bool = False) -> None:
     """The worker's planning conditions (one WorldProvider over WorldConfig(margin)), planners, actor and base;
@@ -307,14 +321,14 @@ def _init_worker(warm_scene: str, specs: list[str], margin: float, model: str, b
     _worker["model"] = model
     _worker["base"] = ExperienceBase.from_file(base) if base else ExperienceBase.from_experiences([])
     _worker["leave_one_out"], _worker["bases"] = leave_one_out, {}
-    _worker["planners"] = {}
+    _worker["planners"], _worker["models"] = {}, {}
     scene = load_scene(warm_scene)
     for spec in specs:
-        name, options = planner_spec(spec)
+        name, options, _worker["models"][spec] = planner_options(spec)
         planner = _worker["planners"][spec] = get_planner(name, **options)
         warm = getattr(planner, "warm_up", None)
         if callable(warm):
-            warm(scene, _context())
+            warm(scene, _context(model=_worker["models"][spec]))
 
 
 def run_one(scene_path: str, planner_name: str, budget_s: float, seed: int) -> dict:
@@ -332,7 +346,8 @@ def run_one(scene_path: str, planner_name: str, budget_s: float, seed: int) -> d
                            "planner": planner_name, "seed": seed, "budget_s": budget_s,
                            "margin_m": _worker["worlds"].config.margin, "plan": None, "check": None, "error": None}
     try:
-        context = _context(scene.id)
+        rec["model"] = _worker["models"][planner_name] or _worker["model"]
+        context = _context(scene.id, _worker["models"][planner_name])
         world = context.world(scene)
         rec["start_distance_m"] = float(np.linalg.norm(world.fk(np.asarray(scene.start_joints)).position - scene.k))
         forget_choices()  # every plan pays for its own approach choice, whichever planner made one before
@@ -428,13 +443,15 @@ def main(argv: list[str] | None = None) -> int:
         from service.planning.planners import get_planner, planner_names
 
         try:
-            parsed = [planner_spec(p) for p in planners]
+            parsed = [planner_options(p) for p in planners]
         except ValueError as exc:
             ap.error(str(exc))
-        unknown = [name for name, _ in parsed if name not in planner_names()]
+        unknown = [name for name, _, _ in parsed if name not in planner_names()]
         if unknown:
             ap.error(f"unknown planners {unknown}; known: {planner_names()}")
-        for spec, (name, options) in zip(planners, parsed):
+        for spec, (name, options, model) in zip(planners, parsed):
+            if model is not None and not Path(model).is_file():
+                ap.error(f"planner {spec!r}: model {model!r} is not a file")
             if options:
                 try:  # a misspelt or invalid option fails here, not in every worker
                     get_planner(name, **options)

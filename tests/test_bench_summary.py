@@ -138,6 +138,39 @@ def test_planner_specs_carry_options_and_name_what_is_malformed():
             planner_spec(bad)
 
 
+def test_a_specs_model_is_the_harnesss_option_and_the_rest_goes_to_the_planner():
+    from bench.planners import planner_options
+
+    assert planner_options("augment[model=models/actor-v2-pool.pt,restarts=1]") == (
+        "augment", {"restarts": 1}, "models/actor-v2-pool.pt")
+    assert planner_options("original") == ("original", {}, None)
+
+
+def test_two_specs_plan_with_their_own_actors_in_one_worker():
+    import bench.planners as harness
+    from service.sim.world import PLANNING
+
+    root = Path(__file__).resolve().parents[1]
+    scene = root / "data" / "scenes-v2" / "train" / "train-0000.json"
+    specs = ["original[restarts=0]", "original[restarts=0,model=models/actor-v2-pool.pt]"]
+    harness._init_worker(str(scene), specs, PLANNING.margin, str(root / "models" / "actor.pt"), None)
+    shipped, other = (harness._context(model=harness._worker["models"][s]).policy() for s in specs)
+    assert shipped is not other
+    recs = [harness.run_one(str(scene), s, 5.0, 0) for s in specs]
+    assert [r["model"] for r in recs] == [str(root / "models" / "actor.pt"), "models/actor-v2-pool.pt"]
+    assert all(r["error"] is None for r in recs)
+
+
+def test_the_harness_refuses_a_model_that_is_not_a_file(capsys, tmp_path):
+    from bench.planners import main
+
+    scenes = Path(__file__).resolve().parents[1] / "data" / "scenes-v2" / "train"
+    with pytest.raises(SystemExit):
+        main(["--scenes", str(scenes), "--planners", "original[model=models/nope.pt]", "--limit", "1",
+              "--out", str(tmp_path)])
+    assert "models/nope.pt" in capsys.readouterr().err
+
+
 def test_the_harness_refuses_an_option_a_planner_does_not_take(capsys, tmp_path):
     from bench.planners import main
 

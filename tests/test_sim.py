@@ -98,6 +98,20 @@ def test_fast_collision_check_agrees_with_contract_check(scene):
             assert w.in_collision(q) == w.in_contact_exact(q)
 
 
+def test_a_parked_robot_comes_back_where_it_was(scene):
+    rng = np.random.default_rng(2)
+    with World(scene) as w:
+        qs = [rng.uniform(w.spec.lower_array, w.spec.upper_array) for _ in range(60)]
+        tools = [w.fk(q).position for q in qs]
+        for q, tool in zip(qs, tools):
+            w.in_collision(q)  # the same configuration before and after: the robot does not set its joints again
+            with w.robot_parked():
+                w.client.performCollisionDetection()
+                assert w.client.getBasePositionAndOrientation(w.robot.body)[0][2] < -50
+            assert np.allclose(w.fk(q).position, tool, atol=1e-9)
+            assert w.in_collision(q) == w.in_contact_exact(q)
+
+
 def test_motion_check_finds_thin_obstacle_a_coarse_check_misses(empty_scene):
     with World(empty_scene) as w:
         q0 = np.asarray(empty_scene.start_joints)

@@ -287,13 +287,14 @@ def _transit_penetration(world, frame, approach: Approach, proxy, obstacles) -> 
     p = frame.point_to_local(pose.position)
     q = canonical_quat(frame.quat_to_local(pose.quaternion))
     total = 0.0
-    for _ in range(TRANSIT_STEPS):
-        if float(np.linalg.norm(p)) <= approach.pre_cut + 0.005:
-            break
-        a = scripted_action(_obs_at(p, q), approach)
-        p = p + LAMBDA * np.clip(a[:3], -1.0, 1.0)
-        q = slerp(q, a[3:], GAMMA)
-        total += proxy.penetration(frame.point_to_world(p), frame.quat_to_world(q), obstacles, CLEAR_MARGIN)
+    with world.robot_parked():
+        for _ in range(TRANSIT_STEPS):
+            if float(np.linalg.norm(p)) <= approach.pre_cut + 0.005:
+                break
+            a = scripted_action(_obs_at(p, q), approach)
+            p = p + LAMBDA * np.clip(a[:3], -1.0, 1.0)
+            q = slerp(q, a[3:], GAMMA)
+            total += proxy.penetration(frame.point_to_world(p), frame.quat_to_world(q), obstacles, CLEAR_MARGIN)
     return total
 
 
@@ -341,19 +342,20 @@ def _scored_candidates(world, frame: TargetFrame, aim: tuple[float, float, float
     quats = quat_multiply(frame.quaternion, local)
     backs = -quat_to_matrix(quats)[:, :, 2]
     aim_cost = AIM_COST * float(np.linalg.norm(aim))
-    for (theta, tilt, psi), quat, back in zip(params, quats, backs):
-        if late():
-            break
-        poses += 1
-        penalty = 0.0
-        for s in (*STRAIGHT_IN, pre_cut):
-            near, inside = proxy.penetrations(k + s * back, quat, obstacles, (CLEAR_MARGIN, world.margin))
-            if inside > 0.0:
+    with world.robot_parked():
+        for (theta, tilt, psi), quat, back in zip(params, quats, backs):
+            if late():
                 break
-            penalty += near
-        else:
-            cost = THETA_COST * (abs(theta) + abs(tilt)) + CLEAR_COST * penalty + aim_cost
-            clear.append((cost, Approach(theta, tilt, psi, pre_cut, aim=aim), quat, back))
+            poses += 1
+            penalty = 0.0
+            for s in (*STRAIGHT_IN, pre_cut):
+                near, inside = proxy.penetrations(k + s * back, quat, obstacles, (CLEAR_MARGIN, world.margin))
+                if inside > 0.0:
+                    break
+                penalty += near
+            else:
+                cost = THETA_COST * (abs(theta) + abs(tilt)) + CLEAR_COST * penalty + aim_cost
+                clear.append((cost, Approach(theta, tilt, psi, pre_cut, aim=aim), quat, back))
     # IK in rounds over the approach angles (each angle's cheapest pose, then its second, ...): a blocked
     # arm rules out an angle's every roll at once, so trying one angle's rolls first would waste the budget
     reachable, cuts, ik_tried = [], [], 0

@@ -16,6 +16,7 @@ from __future__ import annotations
 import enum
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -125,6 +126,10 @@ class Execution:
         return self.status is ExecStatus.valid
 
 
+ROBOT_PARK = (0.0, 0.0, -100.0)
+"""Where `World.robot_parked` moves the robot's base (the hand proxy parks at -50 m): far from every scene."""
+
+
 class _Robot:
     """The robot body of one kind inside one client, with joint bookkeeping."""
 
@@ -146,6 +151,10 @@ class _Robot:
         self.arm_in_movable = [self.movable.index(j) for j in self.arm]
         self.links = list(range(-1, client.getNumJoints(self.body)))
         self._q: list[float] | None = None
+        self.home = client.getBasePositionAndOrientation(self.body)[0]
+        """Where `loadURDF` put the base (identity orientation): the position of its inertial frame, 5 cm above the
+        origin for the Panda, which is what `resetBasePositionAndOrientation` sets; `World.robot_parked` puts it
+        back here."""
 
     def set(self, q: np.ndarray) -> None:
         # compared as a list of floats: np.array_equal costs more than the rest of a cached call
@@ -261,6 +270,19 @@ class World:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    @contextmanager
+    def robot_parked(self):
+        """Move the robot's base far below the scene for the block, and back: queries about other bodies in this
+        client (the hand proxy of `service.baselines.ompl_planners`) then do not pay for the robot's own contact
+        pairs, which Bullet computes on every collision pass (with the arm among the obstacles near k, a hand
+        query cost up to six times as much on v2 `experience`). No robot query (FK, IK, collision) may run inside."""
+        c, body = self.client, self.robot.body
+        c.resetBasePositionAndOrientation(body, ROBOT_PARK, [0, 0, 0, 1])
+        try:
+            yield self
+        finally:
+            c.resetBasePositionAndOrientation(body, self.robot.home, [0, 0, 0, 1])
 
     # -- kinematics -------------------------------------------------------------------------------
     def fk(self, q: np.ndarray) -> Pose:

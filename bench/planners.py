@@ -293,13 +293,9 @@ def planner_spec(spec: str) -> tuple[str, dict[str, Any]]:
     return name.strip(), options
 
 
-HARNESS_OPTIONS = ("model",)
-"""Spec options the harness takes for itself (module docstring) instead of passing them to the planner."""
-
-
 def planner_options(spec: str) -> tuple[str, dict[str, Any], str | None]:
-    """`planner_spec(spec)` with the harness's options taken out -> (name, the planner's options, the spec's
-    `model` or None)."""
+    """`planner_spec(spec)` with the harness's own option taken out (`model`, module docstring) -> (name, the
+    planner's options, the spec's `model` or None)."""
     name, options = planner_spec(spec)
     model = options.pop("model", None)
     return name, options, None if model is None else str(model)

@@ -63,7 +63,8 @@ from service.scene.models import PlanResult, Scene
 from service.sim.shortcut import SMOOTH_RESERVE_S, shortcut_result
 
 DEFAULT_GATE: float | None = None
-"""Similarity below which no reconstruction is done; None: off (see module docstring and bench/README)."""
+"""Similarity below which no reconstruction is done; None: off (see the module docstring; measured by the
+similarity study of `bench/ablations.py`)."""
 
 DEFAULT_SMOOTH = True
 """Shortcut a successful plan's joint path within the budget left (`shortcut_result`), as the OMPL baselines

@@ -245,7 +245,8 @@ def plot(records: list[dict], rows: list[dict], path: Path, title: str) -> None:
 
 # -- workers -------------------------------------------------------------------------------------
 _worker: dict[str, Any] = {}
-"""This worker process's WorldProvider, experience base, actor path and planners (set by `_init_worker`)."""
+"""This worker process's WorldProvider, experience base, actor path, planners and each planner's actor path (set by
+`_init_worker`)."""
 
 
 def _context(scene_id: str | None = None, model: str | None = None):
@@ -320,7 +321,8 @@ def _init_worker(warm_scene: str, specs: list[str], margin: float, model: str, b
     _worker["planners"], _worker["models"] = {}, {}
     scene = load_scene(warm_scene)
     for spec in specs:
-        name, options, _worker["models"][spec] = planner_options(spec)
+        name, options, spec_model = planner_options(spec)
+        _worker["models"][spec] = spec_model or model
         planner = _worker["planners"][spec] = get_planner(name, **options)
         warm = getattr(planner, "warm_up", None)
         if callable(warm):
@@ -342,8 +344,8 @@ def run_one(scene_path: str, planner_name: str, budget_s: float, seed: int) -> d
                            "planner": planner_name, "seed": seed, "budget_s": budget_s,
                            "margin_m": _worker["worlds"].config.margin, "plan": None, "check": None, "error": None}
     try:
-        rec["model"] = _worker["models"][planner_name] or _worker["model"]
-        context = _context(scene.id, _worker["models"][planner_name])
+        rec["model"] = _worker["models"][planner_name]
+        context = _context(scene.id, rec["model"])
         world = context.world(scene)
         rec["start_distance_m"] = float(np.linalg.norm(world.fk(np.asarray(scene.start_joints)).position - scene.k))
         forget_choices()  # every plan pays for its own approach choice, whichever planner made one before

@@ -9,7 +9,8 @@ import pytest
 
 from service.agent import observation as ob
 from service.agent.rollout import PolicyRollout
-from service.agent.scripted import Approach, DemonstratorChooser, choose_approach, scripted_action
+from service.agent.scripted import (HOLD_MIN, PRE_CUT, Approach, DemonstratorChooser, choose_approach, scripted_action,
+                                    waypoint)
 from service.dataset.generator import generate_scene, scene_rng
 from service.scene.frames import scene_frame
 from service.scene.geometry import matrix_to_quat, z_axis
@@ -52,6 +53,19 @@ def test_fixed_approach_is_the_robot_side_one():
     assert np.allclose(act[:3], [-1.0, 0.0, 0.0])  # toward the pre-cut point on +x, full step
     obs[ob.COLLISION] = 1.0
     assert np.allclose(scripted_action(obs, a)[:3], [0.5, 0.0, 0.0])  # refused: back off along the approach
+
+
+def test_a_misaligned_tool_near_the_axis_turns_where_it_is_instead_of_backing_out():
+    a = Approach()  # the approach axis is T_k's +x
+    assert np.allclose(waypoint(np.array([0.3, 0.1, 0.0]), False, a), [PRE_CUT, 0.0, 0.0])  # from afar
+    assert np.allclose(waypoint(np.array([0.05, 0.01, 0.0]), False, a), [0.06, 0.0, 0.0])  # along + lateral
+    assert np.allclose(waypoint(np.array([0.05, 0.05, 0.0]), False, a), [PRE_CUT, 0.0, 0.0])  # wide of the axis
+    assert np.allclose(waypoint(np.array([0.01, 0.0, 0.0]), False, a), [HOLD_MIN, 0.0, 0.0])  # too near to turn
+    assert np.allclose(waypoint(np.array([0.05, 0.01, 0.0]), True, a), 0.0)  # aligned, in the cone: go in
+    # the target moves with the tool: no jump between holding and backing out (the clone averaged the two)
+    ps = [np.array([x, 0.004, 0.0]) for x in np.linspace(0.0, 0.12, 241)]
+    jumps = [np.linalg.norm(waypoint(p1, False, a) - waypoint(p0, False, a)) for p0, p1 in zip(ps, ps[1:])]
+    assert max(jumps) <= 0.0006
 
 
 @pytest.mark.parametrize("theta", [math.pi / 2, -math.pi / 3, math.pi])

@@ -45,9 +45,9 @@ class RecordingActor:
 
 
 def test_a_restart_reaches_where_the_deterministic_rollout_failed():
-    # train-0011: the shipped actor's deterministic rollout runs out of steps, a sampled one reaches (found by
+    # train-0057: the shipped actor's deterministic rollout runs out of steps, a sampled one reaches (found by
     # running the planner over the first 60 v2 train scenes)
-    scene = _scene("train-0011")
+    scene = _scene("train-0057")
     first = _plan(OriginalPlanner(restarts=0), scene)
     assert not first.success and first.failure.value == "max_steps"
     plan = _plan(OriginalPlanner(restarts=2), scene)
@@ -78,7 +78,7 @@ def test_a_plan_that_reaches_first_time_is_not_restarted_and_all_failed_returns_
 
 
 def test_the_augment_agent_reports_the_decisions_of_the_rollout_it_returns():
-    scene = _scene("train-0011")
+    scene = _scene("train-0057")
     plan = _plan(AugmentPlanner(restarts=2, smooth=False), scene)
     attempt = plan.details["attempt"]
     assert attempt >= 1  # a restart won, so the first rollout's decisions had to be left out
@@ -96,7 +96,7 @@ def test_negative_restarts_are_refused(planner):
 def test_a_restart_samples_the_actor_at_every_step(agent):
     """Attempt 0 takes the actor's mean until a move is refused; a restart samples from its first step on (the
     original agent's chooser and the augment agent's reconstruction outside risk cells alike)."""
-    scene = _scene("train-0011")
+    scene = _scene("train-0057")
     context = PlanContext.local()
     actor = RecordingActor(context.policy())
     per_attempt: dict[int, list[bool]] = {}

@@ -50,7 +50,9 @@ Two parts:
    - position: first to the pre-cut point `pre_cut` m from k back along the approach, then straight in onto
      k, so the hand comes in along its own axis instead of sweeping through the peduncle and the main
      branch. The final approach starts once the tool is inside a cone around the approach axis (lateral
-     offset <= CONE * distance + CONE_R) and aligned within ALIGN of it.
+     offset <= CONE * distance + CONE_R) and aligned within ALIGN of it. Nearer to k than the pre-cut point
+     but not yet in the cone or aligned, the tool holds its distance (plus its lateral offset, within
+     [HOLD_MIN, pre_cut]) and turns, rather than backing out to the pre-cut point (`waypoint`).
    - step: the displacement to the current waypoint divided by LAMBDA, scaled down uniformly (not clipped per
      axis) so that its largest component is 1.
 
@@ -86,6 +88,9 @@ CONE_R = 0.008
 """Lateral offset (m) allowed at the tip of the cone."""
 ALIGN = math.radians(22.5)
 """Angle between z_tool and the approach axis below which the final approach may start."""
+HOLD_MIN = 0.04
+"""Nearest distance (m) from the aim point along the approach at which the tool turns into alignment
+(`waypoint`); nearer, it backs out to here first."""
 
 MAX_TURN = math.radians(10.0)
 """Largest turn of the tool per step (rad): the action's target orientation is moved toward the current one
@@ -197,12 +202,17 @@ def nearest_roll(q_local: np.ndarray, approach: Approach) -> int:
 
 def waypoint(p: np.ndarray, aligned: bool, approach: Approach) -> np.ndarray:
     """Where to head from tool position p (in the observation's frame, whose origin is the aim point): the aim point
-    itself once inside the approach cone, else the pre-cut point."""
+    itself once inside the approach cone and aligned, else a point on the approach axis, `along + lateral` from the
+    aim point (the tool's distance along the axis plus its distance from it), within [HOLD_MIN, pre_cut]: the
+    pre-cut point from afar or wide of the axis, but near the axis the tool holds its distance and turns instead
+    of backing out to the pre-cut point. The target then moves continuously with the tool, so that a clone of the
+    rule is not torn between going in and backing out where the tool is near the axis but not yet aligned (the
+    actor stalled there, its action the average of both: v2 `experience`, December 24)."""
     along = float(p @ approach.direction)
     lateral = float(np.linalg.norm(p - along * approach.direction))
     if aligned and along > -0.005 and lateral <= CONE * max(along, 0.0) + CONE_R:
         return np.zeros(3)
-    return approach.pre_cut * approach.direction
+    return float(np.clip(along + lateral, HOLD_MIN, approach.pre_cut)) * approach.direction
 
 
 def scripted_action(obs: np.ndarray, approach: Approach = Approach()) -> np.ndarray:

@@ -13,7 +13,7 @@ from service.agent.scripted import (HOLD_MIN, PRE_CUT, Approach, DemonstratorCho
                                     waypoint)
 from service.dataset.generator import generate_scene, scene_rng
 from service.scene.frames import scene_frame
-from service.scene.geometry import matrix_to_quat, z_axis
+from service.scene.geometry import matrix_to_quat, slerp, z_axis
 from service.scene.models import BoxObstacle, Scene
 from service.sim.checker import check_plan
 from service.sim.world import PLANNING
@@ -66,6 +66,24 @@ def test_a_misaligned_tool_near_the_axis_turns_where_it_is_instead_of_backing_ou
     ps = [np.array([x, 0.004, 0.0]) for x in np.linspace(0.0, 0.12, 241)]
     jumps = [np.linalg.norm(waypoint(p1, False, a) - waypoint(p0, False, a)) for p0, p1 in zip(ps, ps[1:])]
     assert max(jumps) <= 0.0006
+
+
+def test_a_label_quaternion_lies_in_the_observed_orientations_hemisphere_and_moves_as_before():
+    rng = np.random.default_rng(0)
+    a = Approach(theta=2.0, tilt=0.07, psi=1.0)
+    flipped = 0
+    for _ in range(200):
+        obs = np.zeros(ob.OBS_DIM, np.float32)
+        obs[ob.POS] = rng.uniform(-0.3, 0.3, 3) / ob.POS_SCALE
+        obs[ob.QUAT] = ob.canonical_quat(rng.normal(size=4))
+        obs[ob.COLLISION] = float(rng.random() < 0.2)
+        q = scripted_action(obs, a)[3:]
+        assert float(np.dot(q, obs[ob.QUAT])) >= 0.0  # continuous in the observation: no w >= 0 flip
+        flipped += q[3] < 0
+        # the same rotation as its w >= 0 form: SLERP from the tool's orientation turns it the same way
+        assert np.allclose(slerp(obs[ob.QUAT], q, ob.GAMMA), slerp(obs[ob.QUAT], ob.canonical_quat(q), ob.GAMMA),
+                           atol=1e-6)
+    assert flipped > 0  # the case the rule handles occurs
 
 
 @pytest.mark.parametrize("theta", [math.pi / 2, -math.pi / 3, math.pi])

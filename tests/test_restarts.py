@@ -45,15 +45,15 @@ class RecordingActor:
 
 
 def test_a_restart_reaches_where_the_deterministic_rollout_failed():
-    # train-0057: the shipped actor's deterministic rollout runs out of steps, a sampled one reaches (found by
-    # running the planner over the first 60 v2 train scenes)
-    scene = _scene("train-0057")
+    # train-0018: the shipped actor's deterministic rollout is refused against an obstacle, a sampled one reaches
+    # (found by running the planner over the first 120 v2 train scenes)
+    scene = _scene("train-0018")
     first = _plan(OriginalPlanner(restarts=0), scene)
-    assert not first.success and first.failure.value == "max_steps"
+    assert not first.success and first.failure.value == "collision"
     plan = _plan(OriginalPlanner(restarts=2), scene)
     assert plan.success and check_plan(scene, plan.joint_path).success
     attempts = plan.details["attempts"]
-    assert attempts[0] == {**attempts[0], "failure": "max_steps", "steps": first.steps}
+    assert attempts[0] == {**attempts[0], "failure": "collision", "steps": first.steps}
     assert plan.details["attempt"] == len(attempts) - 1 >= 1 and attempts[-1]["failure"] is None
     assert plan.steps == attempts[-1]["steps"] and plan.joint_path[0] == list(scene.start_joints)
     again = _plan(OriginalPlanner(restarts=2), scene)
@@ -70,7 +70,7 @@ def test_a_plan_that_reaches_first_time_is_not_restarted_and_all_failed_returns_
     assert reached.success and reached.details["attempts"] == [
         {**reached.details["attempts"][0], "failure": None}] and reached.details["attempt"] == 0
     assert "smoothing" not in reached.details  # the first rollout's plan is the actor's own path
-    scene = _scene("train-0012")  # every rollout refused against the same obstacle
+    scene = _scene("train-0014")  # every rollout refused against the same obstacle
     first = _plan(OriginalPlanner(restarts=0), scene)
     plan = _plan(OriginalPlanner(restarts=2), scene)
     assert not plan.success and len(plan.details["attempts"]) == 3 and plan.details["attempt"] == 0
@@ -78,7 +78,7 @@ def test_a_plan_that_reaches_first_time_is_not_restarted_and_all_failed_returns_
 
 
 def test_the_augment_agent_reports_the_decisions_of_the_rollout_it_returns():
-    scene = _scene("train-0057")
+    scene = _scene("train-0018")
     plan = _plan(AugmentPlanner(restarts=2, smooth=False), scene)
     attempt = plan.details["attempt"]
     assert attempt >= 1  # a restart won, so the first rollout's decisions had to be left out
@@ -96,7 +96,7 @@ def test_negative_restarts_are_refused(planner):
 def test_a_restart_samples_the_actor_at_every_step(agent):
     """Attempt 0 takes the actor's mean until a move is refused; a restart samples from its first step on (the
     original agent's chooser and the augment agent's reconstruction outside risk cells alike)."""
-    scene = _scene("train-0057")
+    scene = _scene("train-0018")
     context = PlanContext.local()
     actor = RecordingActor(context.policy())
     per_attempt: dict[int, list[bool]] = {}

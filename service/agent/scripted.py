@@ -55,6 +55,15 @@ Two parts:
      [HOLD_MIN, pre_cut]) and turns, rather than backing out to the pre-cut point (`waypoint`).
    - step: the displacement to the current waypoint divided by LAMBDA, scaled down uniformly (not clipped per
      axis) so that its largest component is 1.
+   - the target quaternion's sign: that of the current orientation's hemisphere (`nearest_sign`), not w >= 0.
+     Both signs are the same rotation and SLERP takes the shorter arc, so the moves do not depend on it; the
+     labels a clone learns from do: with w >= 0 the label flips to its negative wherever the target's w crosses
+     0 while the observed orientation moves continuously, and a clone of both sides outputs their average, a
+     short quaternion pointing nowhere (on the demonstrator's own runs, 7 % of the labels on v2 `train` scenes
+     and 13 % on v2 `experience` scenes lay in the other hemisphere; along the rollouts on `experience` of
+     models/actor-v2-hold.pt, trained with w >= 0, its target lay a median 21 deg (90th percentile 64 deg) from
+     the label where the label's |w| < 0.1, 13-20 deg (29-37 deg) elsewhere). models/actor.pt is trained with
+     this rule (models/MODEL_CARD.md).
 
 `Approach()` (theta 0, no tilt, nearest roll) is the fixed -x approach the v1 actor (models/actor-v1.pt) was
 trained with (models/MODEL_CARD-v1.md); `--fixed` of the command line below measures it. The rule of that run
@@ -77,7 +86,7 @@ from service.agent.observation import (ACT_DIM, COLLISION, GAMMA, LAMBDA, OBS_DI
                                        canonical_quat, tool_pos_local)
 from service.scene.frames import TargetFrame, scene_frame
 from service.baselines.ompl_planners import cutting_quaternion, hand_proxy
-from service.scene.geometry import quat_angle, quat_multiply, quat_to_matrix, slerp, z_axis
+from service.scene.geometry import nearest_sign, quat_angle, quat_multiply, quat_to_matrix, slerp, z_axis
 from service.scene.models import Failure, PlanResult
 
 PRE_CUT = 0.08
@@ -233,10 +242,10 @@ def scripted_action(obs: np.ndarray, approach: Approach = Approach()) -> np.ndar
     turn = GAMMA * quat_angle(q_local, target)
     if turn > approach.max_turn:
         # an intermediate target, so that this step's SLERP turns the tool by max_turn only
-        target = canonical_quat(slerp(q_local, target, approach.max_turn / turn))
+        target = slerp(q_local, target, approach.max_turn / turn)
     a = np.empty(ACT_DIM, dtype=np.float32)
     a[:3] = step
-    a[3:] = target
+    a[3:] = nearest_sign(target, q_local)
     return a
 
 

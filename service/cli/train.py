@@ -1,9 +1,9 @@
 """`pickbrain train`: train the original agent with SAC (`service.agent.sac`), or export a trained actor.
 
     pickbrain train --episodes 6000 --seed 1 --run sac-s1            # writes runs/train/sac-s1/
-    pickbrain train --run sac-v2-pool-s1 --seed 1 --episodes 8000 --eval-every 2 --eval-scenes 25 --obs-extension approach \
-        --scenes runs/pool/train --eval-sets runs/pool/train runs/val \
-        --val-sets runs/val data/scenes-v2/experience    # the shipped actor's run (models/MODEL_CARD.md)
+    pickbrain train --run sac-v2-sign-s1 --seed 1 --episodes 8000 --eval-every 2 --eval-scenes 25 --obs-extension approach \
+        --scenes runs/pool-train --eval-sets runs/pool-train runs/pool-val \
+        --val-sets runs/pool-val data/scenes-v2/experience    # the shipped actor's run (models/MODEL_CARD.md)
     pickbrain train --episodes 6000 --run sac-s1 --resume runs/train/sac-s1/ckpt-01200.pt
     pickbrain train --export runs/train/sac-s1/best-actor.pt -o models/actor.pt
 

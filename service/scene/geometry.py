@@ -41,6 +41,12 @@ def slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
     return (np.sin((1.0 - t) * theta) / s) * q0 + (np.sin(t * theta) / s) * q1
 
 
+def nearest_sign(q: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """q or -q (the same rotation), whichever lies in ref's hemisphere (q . ref >= 0). (4,), (4,) -> (4,)."""
+    q = np.asarray(q, float)
+    return -q if float(np.dot(q, ref)) < 0.0 else q
+
+
 def quat_angle(q0: np.ndarray, q1: np.ndarray) -> float:
     """Rotation angle (rad) between two orientations, in [0, pi]."""
     dot = abs(float(np.dot(normalize(q0), normalize(q1))))

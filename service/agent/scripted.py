@@ -55,7 +55,7 @@ Two parts:
      [HOLD_MIN, pre_cut]) and turns, rather than backing out to the pre-cut point (`waypoint`).
    - step: the displacement to the current waypoint divided by LAMBDA, scaled down uniformly (not clipped per
      axis) so that its largest component is 1.
-   - the target quaternion's sign: that of the current orientation's hemisphere (`nearest_sign`), not w >= 0.
+   - the target quaternion's sign: that of the current orientation's hemisphere (`align_signs`), not w >= 0.
      Both signs are the same rotation and SLERP takes the shorter arc, so the moves do not depend on it; the
      labels a clone learns from do: with w >= 0 the label flips to its negative wherever the target's w crosses
      0 while the observed orientation moves continuously, and a clone of both sides outputs their average, a
@@ -86,7 +86,7 @@ from service.agent.observation import (ACT_DIM, COLLISION, GAMMA, LAMBDA, OBS_DI
                                        canonical_quat, tool_pos_local)
 from service.scene.frames import TargetFrame, scene_frame
 from service.baselines.ompl_planners import cutting_quaternion, hand_proxy
-from service.scene.geometry import nearest_sign, quat_angle, quat_multiply, quat_to_matrix, slerp, z_axis
+from service.scene.geometry import align_signs, quat_angle, quat_multiply, quat_to_matrix, slerp, z_axis
 from service.scene.models import Failure, PlanResult
 
 PRE_CUT = 0.08
@@ -245,7 +245,7 @@ def scripted_action(obs: np.ndarray, approach: Approach = Approach()) -> np.ndar
         target = slerp(q_local, target, approach.max_turn / turn)
     a = np.empty(ACT_DIM, dtype=np.float32)
     a[:3] = step
-    a[3:] = nearest_sign(target, q_local)
+    a[3:] = align_signs(target, q_local)
     return a
 
 

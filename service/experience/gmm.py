@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from service.scene.geometry import normalize, quat_conjugate, quat_multiply
+from service.scene.geometry import align_signs, normalize, quat_conjugate, quat_multiply
 
 DEFAULT_REG = 1e-6
 """lambda of the covariance regulariser lambda*I, in squared data units: a floor of (1 mm)^2 on position variances
@@ -249,12 +249,6 @@ class WeightedGMM:
 # 3-D basis and doubled, so |v| is the rotation angle itself: that makes the data genuinely 3-D as the paper's GMM
 # needs, and lambda and the covariances read in rad^2 of rotation. Each sample is first sign-aligned so that
 # q_ref . q >= 0, because q and -q are one rotation and only the aligned one lies within pi of q_ref.
-
-
-def align_signs(q: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
-    """(n, 4) quaternions flipped onto q_ref's hemisphere (q . q_ref >= 0)."""
-    q = np.asarray(q, dtype=float)
-    return np.where((q @ q_ref < 0)[:, None], -q, q)
 
 
 def log_map(q_ref: np.ndarray, q: np.ndarray) -> np.ndarray:

@@ -41,10 +41,11 @@ def slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
     return (np.sin((1.0 - t) * theta) / s) * q0 + (np.sin(t * theta) / s) * q1
 
 
-def nearest_sign(q: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """q or -q (the same rotation), whichever lies in ref's hemisphere (q . ref >= 0). (4,), (4,) -> (4,)."""
-    q = np.asarray(q, float)
-    return -q if float(np.dot(q, ref)) < 0.0 else q
+def align_signs(q: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    """Each quaternion or its negative (the same rotation), whichever lies in q_ref's hemisphere (q . q_ref >= 0).
+    (..., 4), (4,) -> (..., 4)."""
+    q = np.asarray(q, dtype=float)
+    return np.where((q @ q_ref < 0)[..., None], -q, q)
 
 
 def quat_angle(q0: np.ndarray, q1: np.ndarray) -> float:

@@ -8,12 +8,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pybullet
 import pytest
 
 from service.baselines.ompl_planners import OmplOptions, sample_cutting_goals
 from service.planning.context import PlanContext
 from service.planning.planners import (Planner, UnknownPlanner, get_planner, planner_names, register,
                                        unregister)
+from service.scene.features import ObstacleArrays
 from service.scene.models import Failure, Scene, load_scene
 from service.sim.checker import CheckFailure, check_plan
 from service.sim.world import PLANNING, GoalRegion, World
@@ -256,3 +258,76 @@ def test_a_start_path_is_reused_when_the_search_goes_on_from_it(name, wall_scene
     with pytest.raises(ValueError, match="start_joints"):
         _planner(name).plan(wall_scene, budget_s=BUDGET_S, seed=0, context=PlanContext.local(),
                             start_path=prefix[1:])
+
+
+# --- the hand's pre-filter: spheres inside the hand against the scene's primitives -----------------------
+
+DENSE = Path(__file__).parent.parent / "data" / "scenes-v2" / "experience" / "experience-0000.json"
+"""A dense-clutter scene of the v2 `experience` split (60 obstacles: capsules, spheres and boxes)."""
+
+
+def _probe(client, radius: float = 1e-3) -> int:
+    return client.createMultiBody(0, client.createCollisionShape(pybullet.GEOM_SPHERE, radius=radius), -1)
+
+
+def test_signed_distance_to_the_scene_primitives_matches_bullet():
+    scene = load_scene(str(DENSE))
+    arrays = ObstacleArrays.of_scene(scene)
+    rng = np.random.default_rng(0)
+    centres = [np.add(o.a, o.b) / 2 if o.kind == "capsule" else o.center for o in scene.obstacles]
+    points = np.vstack([np.asarray(scene.k) + rng.uniform(-0.12, 0.12, (150, 3)),
+                        np.asarray(centres) + rng.normal(0.0, 0.004, (len(centres), 3))])
+    ours = arrays.signed_distance(points)
+    with World(scene) as w:
+        probe = _probe(w.client)
+        try:
+            theirs = []
+            for p in points:
+                w.client.resetBasePositionAndOrientation(probe, list(p), [0, 0, 0, 1])
+                theirs.append(min((cp[8] for b in w.obstacle_bodies for cp in w.client.getClosestPoints(probe, b, 0.5)),
+                                  default=np.inf) + 1e-3)
+        finally:
+            w.client.removeBody(probe)
+    theirs = np.asarray(theirs)
+    assert (ours < 0).sum() >= 10 and (ours > 0).sum() >= 10  # both sides of the surfaces are tested
+    # Bullet rounds a box's edges and corners by its 1 mm collision margin: up to (sqrt(3) - 1) mm farther there
+    assert np.all(ours <= theirs + 1e-6) and np.allclose(ours, theirs, atol=0.75e-3)
+    near = arrays.near(scene.k, 0.05)
+    close = np.linalg.norm(points - np.asarray(scene.k), axis=1) < 0.02
+    assert len(near.capsule_r) + len(near.sphere_r) + len(near.box_half) < len(scene.obstacles) + 1
+    assert np.allclose(np.minimum(near.signed_distance(points[close]), 0.03), np.minimum(ours[close], 0.03))
+
+
+def test_inner_spheres_lie_inside_the_hand_and_flag_only_poses_bullet_finds_touching():
+    from service.agent.scripted import THETAS, TILTS, _candidates
+    from service.baselines.ompl_planners import hand_proxy
+    from service.scene.frames import scene_frame
+    from service.scene.geometry import quat_multiply, quat_to_matrix
+
+    scene = load_scene(str(DENSE))
+    with PLANNING.build(scene) as world:
+        proxy, c = hand_proxy(world), world.client
+        spheres = proxy.inner_spheres
+        assert len(spheres) >= 8 and spheres[:, 3].min() > 0.005
+        probe = _probe(c)
+        try:
+            pos, orn = c.multiplyTransforms([0, 0, 0], [0, 0, 0, 1], *proxy._tool_inv)
+            c.resetBasePositionAndOrientation(proxy.body, pos, orn)  # tool frame = world frame
+            for x, y, z, r in spheres:
+                c.resetBasePositionAndOrientation(probe, [x, y, z], [0, 0, 0, 1])
+                depth = min(cp[8] for link in proxy.rigid_links for cp in c.getClosestPoints(probe, proxy.body, 0.0, -1, link))
+                assert depth + 1e-3 <= -r + 2e-4  # the centre is at least r inside a tool-rigid link
+        finally:
+            c.removeBody(probe)
+            proxy.park()
+        _, local = _candidates(THETAS, TILTS)
+        quats = quat_multiply(scene_frame(scene).quaternion, local)
+        k = np.asarray(scene.k, float)
+        flagged = proxy.surely_touching(np.broadcast_to(k, (len(quats), 3)), quat_to_matrix(quats),
+                                        ObstacleArrays.of_scene(scene), world.margin)
+        obstacles = frozenset(world.obstacle_bodies)
+        with world.robot_parked():
+            touching = np.array([proxy.touches(k, q, obstacles, world.margin) for q in quats])
+        proxy.park()
+    assert touching[flagged].all()  # never a pose Bullet finds clear
+    assert flagged.sum() >= 0.8 * touching.sum() > 0

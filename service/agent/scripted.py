@@ -11,7 +11,9 @@ Two parts:
    - clearance (cheap, no IK): the hand (`HandProxy`: the tool-rigid links at a tool pose) must be clear of
      every obstacle, at the world's margin, at the cutting pose and at `STRAIGHT_IN` points back along the
      approach up to the pre-cut point (the straight-in motion); what it still touches within
-     `CLEAR_MARGIN` is the candidate's clearance penalty.
+     `CLEAR_MARGIN` is the candidate's clearance penalty. Poses whose hand surely touches an obstacle are
+     dropped first without the simulator (`HandProxy.surely_touching`: spheres inside the hand against the
+     scene's primitives), the same poses Bullet's contact pass would drop, in dense clutter most of them.
    - reachability: in order of `cost` (clearance penalty, |theta|), IK of the cutting and the pre-cut pose
      seeded at the start (then the rest pose), both configurations inside the joint limits and collision-free,
      the cutting one in the goal region; the joint segment pre-cut -> cut collision-free.
@@ -84,6 +86,7 @@ import numpy as np
 
 from service.agent.observation import (ACT_DIM, COLLISION, GAMMA, LAMBDA, OBS_DIM, POS, POS_SCALE, QUAT,
                                        canonical_quat, tool_pos_local)
+from service.scene.features import ObstacleArrays
 from service.scene.frames import TargetFrame, scene_frame
 from service.baselines.ompl_planners import cutting_quaternion, hand_proxy
 from service.scene.geometry import align_signs, quat_angle, quat_multiply, quat_to_matrix, slerp, z_axis
@@ -349,7 +352,7 @@ def _candidates(thetas: tuple[float, ...], tilts: tuple[float, ...]) -> tuple[li
 
 
 def _scored_candidates(world, frame: TargetFrame, aim: tuple[float, float, float], thetas, tilts, pre_cut: float,
-                       max_ik: int, late, proxy, obstacles
+                       max_ik: int, late, proxy, obstacles, arrays: ObstacleArrays
                        ) -> tuple[list[tuple[float, Approach]], list[np.ndarray], int, int, int]:
     """Part 1's clearance, reachability and transit for the candidates aimed at `frame`'s origin (`aim` from k)
     -> (reachable candidates as (cost, Approach), cheapest first; their cutting configurations; poses checked;
@@ -359,13 +362,19 @@ def _scored_candidates(world, frame: TargetFrame, aim: tuple[float, float, float
     poses, clear = 0, []
     params, local = _candidates(tuple(thetas), tuple(tilts))
     quats = quat_multiply(frame.quaternion, local)
-    backs = -quat_to_matrix(quats)[:, :, 2]
+    rotations = quat_to_matrix(quats)
+    backs = -rotations[:, :, 2]
     aim_cost = AIM_COST * float(np.linalg.norm(aim))
+    # most poses of dense clutter put the hand into an obstacle: flag those that surely do without Bullet (the
+    # same poses are rejected, ~5x cheaper), and run Bullet's contact pass on the rest as before
+    touching = proxy.surely_touching(np.broadcast_to(k, backs.shape), rotations, arrays, world.margin)
     with world.robot_parked():
-        for (theta, tilt, psi), quat, back in zip(params, quats, backs):
+        for (theta, tilt, psi), quat, back, surely in zip(params, quats, backs, touching):
             if late():
                 break
             poses += 1
+            if surely:
+                continue
             penalty = 0.0
             for s in (*STRAIGHT_IN, pre_cut):
                 near, inside = proxy.penetrations(k + s * back, quat, obstacles, (CLEAR_MARGIN, world.margin))
@@ -412,6 +421,7 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
     frame = frame or scene_frame(world.scene)
     proxy = hand_proxy(world)
     obstacles = frozenset(world.obstacle_bodies)
+    arrays = ObstacleArrays.of_scene(world.scene)
     poses = clear = ik_tried = dry_runs = 0
     cuts: list[np.ndarray] = []
     candidates: list[tuple[float, Approach]] = []
@@ -425,7 +435,8 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
         aimed = aim_frame(frame, aim)  # every approach of this pass aims here, the fixed one (at k) included
         try:
             scored, found, *counts = _scored_candidates(world, aimed, aim, thetas, tilts, pre_cut,
-                                                        MAX_IK if n == 0 else AIM_IK, late, proxy, obstacles)
+                                                        MAX_IK if n == 0 else AIM_IK, late, proxy, obstacles,
+                                                        arrays)
         finally:
             proxy.park()
         poses, clear, ik_tried = poses + counts[0], clear + counts[1], ik_tried + counts[2]

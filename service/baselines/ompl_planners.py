@@ -94,7 +94,9 @@ from dataclasses import asdict, dataclass, replace
 from typing import Any, Sequence
 
 import numpy as np
+import pybullet
 
+from service.scene.features import ObstacleArrays
 from service.scene.frames import scene_frame
 from service.scene.geometry import matrix_to_quat, quat_to_matrix
 from service.scene.models import Failure, PlanResult, Scene
@@ -318,6 +320,7 @@ class HandProxy:
             client.resetJointState(self.body, names[name], float(v))
         st = client.getLinkState(self.body, tool, computeForwardKinematics=True)
         self._tool_inv = client.invertTransform(st[4], st[5])
+        self.inner_spheres = _inner_spheres(self)
         self.park()
 
     def park(self) -> None:
@@ -343,9 +346,90 @@ class HandProxy:
                         depths[i] += margin - cp[8] + 1e-9
         return depths
 
+    def surely_touching(self, positions: np.ndarray, rotations: np.ndarray, obstacles: ObstacleArrays,
+                        margin: float) -> np.ndarray:
+        """(N, 3) tool positions, (N, 3, 3) tool rotations -> (N,) bool: the hand certainly comes within `margin`
+        of an obstacle at these poses, because one of its `inner_spheres` does (by SURE_TOL more than needed, for
+        Bullet's own tolerance). No simulator call: a pose it flags is one `penetrations` would find touching,
+        and in dense clutter it flags most of those at a fraction of the cost (`python -m bench.choice`: of the
+        approach choice's candidate poses at k, on 100 v2 `experience` scenes 86 % of those Bullet finds touching
+        and on 100 v2 `train` scenes 69 %, none that Bullet finds clear; 7.8 against 41.9 ms and 6.0 against
+        20.9 ms per scene). False where it cannot tell."""
+        positions, rotations = np.asarray(positions, float), np.asarray(rotations, float)
+        hit = np.zeros(len(positions), bool)
+        if not len(positions):
+            return hit
+        mid = positions.mean(axis=0)
+        spread = float(np.max(np.linalg.norm(positions - mid, axis=1)))
+        hand = float(np.max(np.linalg.norm(self.inner_spheres[:, :3], axis=1) + self.inner_spheres[:, 3], initial=0.0))
+        obstacles = obstacles.near(mid, spread + hand + margin)
+        for c, r in zip(self.inner_spheres[:, :3], self.inner_spheres[:, 3]):
+            live = np.flatnonzero(~hit)
+            if not len(live):
+                break
+            centres = positions[live] + rotations[live] @ c
+            mid = centres.mean(axis=0)
+            reach = float(np.max(np.linalg.norm(centres - mid, axis=1))) + r + margin
+            hit[live] = obstacles.near(mid, reach).signed_distance(centres) - r <= margin - SURE_TOL
+        return hit
+
     def touches(self, position, quaternion, obstacles: frozenset, margin: float) -> bool:
         """Do the tool-rigid links come within `margin` of a body in `obstacles` at this tool pose?"""
         return self.penetration(position, quaternion, obstacles, margin) > 0.0
+
+
+INNER_SPHERES = 16
+"""Spheres inside the hand's collision shapes that `HandProxy.surely_touching` tests, the largest cover first. On the
+576 candidate poses of each of the first 30 v2 `experience` scenes, 6 / 8 / 12 / 16 of them flagged 10,992 /
+11,110 / 12,676 / 14,846 poses in 3.8 / 5.0 / 6.3 / 7.0 ms per scene: each pose a sphere more flags saves a ~30 us
+Bullet pass."""
+INNER_SPACING = 0.01
+"""Grid spacing (m) of the candidate sphere centres inside each collision hull."""
+SURE_TOL = 1e-3
+"""How much nearer than the margin (m) an inner sphere must come for `surely_touching` to flag the pose: Bullet
+rounds a box's edges and corners by its 1 mm collision margin, so near a corner it measures up to (sqrt(3) - 1) mm
+more than the exact distance (`ObstacleArrays.signed_distance`, never more than Bullet's)."""
+
+
+def _obj_vertices(path: str) -> np.ndarray:
+    """The vertices of a Wavefront OBJ file, (V, 3)."""
+    with open(path, encoding="utf-8") as f:
+        return np.array([[float(x) for x in line.split()[1:4]] for line in f if line.startswith("v ")], float)
+
+
+def _inner_spheres(proxy: HandProxy) -> np.ndarray:
+    """(S, 4) spheres [x, y, z, r] in the tool frame inside the convex hulls that Bullet collides the tool-rigid
+    links' meshes as (with a pose-independent margin Bullet only adds to them). Centres on an INNER_SPACING grid,
+    radius the distance to the nearest hull facet; INNER_SPHERES of them picked greedily, each covering the most
+    grid centres the ones before left uncovered. Links with other shapes than meshes get none (conservative)."""
+    from scipy.spatial import ConvexHull
+
+    c = proxy.client
+    pos, orn = c.multiplyTransforms([0, 0, 0], [0, 0, 0, 1], *proxy._tool_inv)
+    c.resetBasePositionAndOrientation(proxy.body, pos, orn)  # the tool frame is the world frame here
+    candidates = [np.empty((0, 4))]
+    for link in sorted(proxy.rigid_links):
+        inertial = c.getLinkState(proxy.body, link, computeForwardKinematics=True)[:2]
+        for shape in c.getCollisionShapeData(proxy.body, link):
+            if shape[2] != pybullet.GEOM_MESH:
+                continue
+            frame_pos, frame_orn = c.multiplyTransforms(*inertial, shape[5], shape[6])
+            rot = np.array(c.getMatrixFromQuaternion(frame_orn)).reshape(3, 3)
+            hull = ConvexHull(_obj_vertices(shape[4].decode()) * np.asarray(shape[3]) @ rot.T + frame_pos)
+            lo, hi = hull.points.min(axis=0), hull.points.max(axis=0)
+            grid = np.stack(np.meshgrid(*(np.arange(a, b, INNER_SPACING) for a, b in zip(lo, hi)), indexing="ij"),
+                            axis=-1).reshape(-1, 3)
+            depth = np.min(-(grid @ hull.equations[:, :3].T + hull.equations[:, 3]), axis=1)
+            candidates.append(np.c_[grid[depth > 0.0], depth[depth > 0.0]])
+    cand = np.vstack(candidates)
+    covers = np.linalg.norm(cand[:, None, :3] - cand[None, :, :3], axis=2) <= cand[:, 3:4]
+    chosen, uncovered = [], np.ones(len(cand), bool)
+    while len(chosen) < INNER_SPHERES and uncovered.any():
+        gain = (covers & uncovered).sum(axis=1)
+        i = int(np.argmax(gain))
+        chosen.append(cand[i])
+        uncovered &= ~covers[i]
+    return np.array(chosen).reshape(-1, 4)
 
 
 _hand_proxies: dict[tuple[int, str], HandProxy] = {}

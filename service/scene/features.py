@@ -197,6 +197,65 @@ def occupied(points: np.ndarray, scene) -> np.ndarray:
     return mask
 
 
+@dataclass(frozen=True)
+class ObstacleArrays:
+    """The scene's obstacles and main branch (world frame) as arrays per kind, for signed distances of many
+    points at once: capsules (a, b (M, 3), radius (M,)), spheres (centre (M, 3), radius (M,)), boxes (centre
+    (M, 3), rotation (M, 3, 3) whose columns are the box axes, half extents (M, 3)). Built by `of_scene`."""
+
+    capsule_a: np.ndarray
+    capsule_b: np.ndarray
+    capsule_r: np.ndarray
+    sphere_c: np.ndarray
+    sphere_r: np.ndarray
+    box_c: np.ndarray
+    box_rot: np.ndarray
+    box_half: np.ndarray
+
+    @classmethod
+    def of_scene(cls, scene) -> "ObstacleArrays":
+        prims = _primitives_world(scene)
+
+        def stack(kind: str, i: int, shape: tuple[int, ...]) -> np.ndarray:
+            return np.array([p[i] for p in prims if p[0] == kind], float).reshape(-1, *shape)
+
+        return cls(stack("capsule", 1, (3,)), stack("capsule", 2, (3,)), stack("capsule", 3, ()),
+                   stack("sphere", 1, (3,)), stack("sphere", 2, ()),
+                   stack("box", 1, (3,)), stack("box", 3, (3, 3)), stack("box", 2, (3,)))
+
+    def near(self, point: np.ndarray, reach: float) -> "ObstacleArrays":
+        """The obstacles that may come within `reach` (m) of `point` (3,): capsules and spheres by their exact
+        distance, boxes by their bounding sphere."""
+        p = np.asarray(point, float)
+        e = self.capsule_b - self.capsule_a
+        t = np.clip(np.einsum("mi,mi->m", p - self.capsule_a, e) / np.einsum("mi,mi->m", e, e), 0.0, 1.0)
+        cap = np.linalg.norm(self.capsule_a + t[:, None] * e - p, axis=1) - self.capsule_r <= reach
+        sph = np.linalg.norm(self.sphere_c - p, axis=1) - self.sphere_r <= reach
+        box = np.linalg.norm(self.box_c - p, axis=1) - np.linalg.norm(self.box_half, axis=1) <= reach
+        return ObstacleArrays(self.capsule_a[cap], self.capsule_b[cap], self.capsule_r[cap], self.sphere_c[sph],
+                              self.sphere_r[sph], self.box_c[box], self.box_rot[box], self.box_half[box])
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) points -> (N,) distance to the nearest obstacle surface, negative inside; inf with none."""
+        p = np.asarray(points, float).reshape(-1, 3)
+        out = np.full(len(p), np.inf)
+        if len(self.capsule_r):
+            e = self.capsule_b - self.capsule_a
+            w = p[:, None, :] - self.capsule_a[None]
+            t = np.clip(np.einsum("nmi,mi->nm", w, e) / np.einsum("mi,mi->m", e, e), 0.0, 1.0)
+            w -= t[..., None] * e[None]
+            out = np.minimum(out, (np.sqrt(np.einsum("nmi,nmi->nm", w, w)) - self.capsule_r).min(axis=1))
+        if len(self.sphere_r):
+            w = p[:, None, :] - self.sphere_c[None]
+            out = np.minimum(out, (np.sqrt(np.einsum("nmi,nmi->nm", w, w)) - self.sphere_r).min(axis=1))
+        if len(self.box_half):
+            q = np.abs(np.einsum("mji,nmj->nmi", self.box_rot, p[:, None, :] - self.box_c[None])) - self.box_half
+            inside = np.minimum(q.max(axis=2), 0.0)
+            np.maximum(q, 0.0, out=q)
+            out = np.minimum(out, (np.sqrt(np.einsum("nmi,nmi->nm", q, q)) + inside).min(axis=1))
+        return out
+
+
 # -- p_obs --------------------------------------------------------------------------------------------
 
 def _block_contains(prim: tuple, xs: np.ndarray, ys: np.ndarray, zs: np.ndarray) -> np.ndarray:

@@ -319,12 +319,11 @@ class World:
             perr = float(np.linalg.norm(pose.position - position))
             oerr = quat_angle(pose.quaternion, quaternion)
             if perr <= IK_POSITION_TOL and oerr <= IK_ORIENTATION_TOL:
-                if self.spec.within_limits(q):
-                    return IKSolution(q, True, IKReason.ok, perr, oerr)
-                best = IKSolution(q, False, IKReason.joint_limits, perr, oerr)
-                clipped = np.clip(q, self.spec.lower_array, self.spec.upper_array)
-                q = clipped
-                continue
+                # A converged answer outside the limits is final: refining from it clipped into the limits never
+                # converged inside them (0 of 14,931 successes in the choices and plans of 30 v2 experience and
+                # 60 v2 train scenes came after such an answer), and the rounds cost ~2 ms per failing IK.
+                ok = self.spec.within_limits(q)
+                return IKSolution(q, ok, IKReason.ok if ok else IKReason.joint_limits, perr, oerr)
             if best is None or perr < best.position_error:
                 best = IKSolution(q, False, IKReason.not_converged, perr, oerr)
         return best  # type: ignore[return-value]

@@ -258,7 +258,7 @@ def test_augment_plan_is_deterministic_and_consistent_with_the_checker(open_scen
     from service.sim.checker import check_plan
 
     exp = _experience(open_scene, [_cell(size=2.0)])  # one risk cell over the whole workspace, GMMs at k
-    planner = AugmentPlanner(max_steps=20, max_step_s=60.0)  # no clock-bound stop
+    planner = AugmentPlanner(max_steps=20, max_step_s=60.0, polish_s=60.0)  # no clock-bound stop
     a = planner.plan(open_scene, budget_s=120.0, seed=3, context=_context(actor_path, [exp]))
     b = planner.plan(open_scene, budget_s=120.0, seed=3, context=_context(actor_path, [exp]))
     assert a.joint_path == b.joint_path and a.details["decisions"] == b.details["decisions"]
@@ -268,11 +268,17 @@ def test_augment_plan_is_deterministic_and_consistent_with_the_checker(open_scen
     assert check_plan(open_scene, a.joint_path).success == a.success
     assert a.success  # the experience leads straight to the cutting pose in the open scene
     sm = a.details["smoothing"]  # shortcutting: never longer, endpoints kept, still passes the checker
-    assert a.path_length_m <= sm["raw_path_length_m"] + 1e-12 and len(a.joint_path) <= sm["raw_waypoints"]
+    assert a.path_length_m <= sm["raw_path_length_m"] + 1e-12 and len(a.joint_path) == sm["waypoints"]
     assert a.joint_path[0] == pytest.approx(list(open_scene.start_joints))
     raw = AugmentPlanner(max_steps=20, max_step_s=60.0, smooth=False).plan(
         open_scene, budget_s=120.0, seed=3, context=_context(actor_path, [exp]))
     assert raw.joint_path[-1] == pytest.approx(a.joint_path[-1]) and len(raw.joint_path) == sm["raw_waypoints"]
+    greedy = AugmentPlanner(max_steps=20, max_step_s=60.0, polish_s=0.0).plan(  # the greedy pass alone
+        open_scene, budget_s=120.0, seed=3, context=_context(actor_path, [exp]))
+    assert greedy.details["smoothing"]["accepted"]["partial"] == 0 < sm["accepted"]["partial"] + 1
+    assert a.path_length_m <= greedy.path_length_m + 1e-12 and check_plan(open_scene, greedy.joint_path).success
+    with pytest.raises(ValueError, match="polish"):
+        AugmentPlanner(polish_s=-1.0)
 
     # a random actor without experience does not get there; the result still agrees with the checker
     c = planner.plan(open_scene, budget_s=120.0, seed=3, context=_context(actor_path, []))

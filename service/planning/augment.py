@@ -28,11 +28,11 @@ shortcuts that are collision-free (checked as every move) and shorten the tool p
 budget left, as the OMPL baselines simplify theirs. It changes neither success nor the steps taken, only the
 waypoints returned; `details.smoothing` keeps the raw rollout's length and waypoint count. On the `experience`
 split it took the median tool path of successes from 0.390 m to 0.301 m (1.38x to 1.09x the straight line; old
-split, v1 pair). It is the greedy pass of `service.sim.shortcut`; the partial shortcuts `auto`'s sampler stage
-uses are not: on the 13 successes of v2 `experience` (`python -m bench.planners --scenes
-data/scenes-v2/experience --planners augment --leave-one-out`, December 18) they would take the median path from
-0.396 to 0.375 m but the median time from 0.366 to 0.399 s (the greedy pass: a median 0.037 s), against the 0.3 s
-the augment agent is asked to plan in.
+split, v1 pair). It is the greedy pass of `service.sim.shortcut`, then its partial shortcuts until
+`POLISH_PATIENCE` tries in a row fail, both within `POLISH_S` (`polish_s`; 0: the greedy pass alone, in the budget
+left). On December 18 the partial shortcuts were left out: they took the median time of v2 `experience` plans from
+0.366 to 0.399 s against the 0.3 s the augment agent is asked to plan in; since the approach choice costs about half
+as much (December 24 evening, `bench/choice.py`), they fit (`POLISH_S`).
 
 Determinism: all randomness (actor samples, GMM draws) comes from the rollout's generator seeded by `seed`, so
 a plan is reproduced exactly when the budget is not binding (a step's rejection loop also stops at
@@ -54,6 +54,8 @@ import dataclasses
 import time
 from typing import Any
 
+import numpy as np
+
 from service.agent.rollout import (MAX_STEPS, PATIENCE, RESTARTS, PolicyRollout, StepContext, StepDecision,
                                    check_restarts)
 from service.agent.scripted import AIMS
@@ -69,6 +71,14 @@ similarity study of `bench/ablations.py`)."""
 DEFAULT_SMOOTH = True
 """Shortcut a successful plan's joint path within the budget left (`shortcut_result`), as the OMPL baselines
 simplify theirs; the raw rollout's length stays in details["smoothing"]["raw_path_length_m"]."""
+POLISH_S = 0.05
+"""Time limit (s) of shortcutting a successful plan (the greedy pass and the partial shortcuts after it). On v2
+`experience`, `--leave-one-out`, one command (`python -m bench.planners --scenes data/scenes-v2/experience --split
+experience --planners 'augment[polish_s=0],augment[polish_s=0.03,polish_patience=60],augment,
+augment[polish_s=0.05,polish_patience=60]' --leave-one-out`, December 24 evening), on the 85 scenes all four solved:
+mean tool path 0.4150 / 0.3997 / 0.3979 / 0.3964 m, median time 0.153 / 0.175 / 0.177 / 0.193 s; success 85 % each."""
+POLISH_PATIENCE = 20
+"""Partial shortcuts failing in a row after which shortcutting stops (`service.sim.shortcut`; `POLISH_S`)."""
 
 class AugmentChooser:
     """Per-step chooser (`service.planning.policy` protocol) of the augment agent for one experience.
@@ -110,7 +120,7 @@ class AugmentPlanner:
     """The augment agent as a `StepPlanner` (registry name "augment").
 
     similarity_gate: module docstring; params / overrides: `FusionParams` (tau, epsilon, max_step_s); smooth:
-    shortcut a successful path (module docstring); restarts: rollouts after a failed one, sampling the actor at
+    shortcut a successful path, polish_s / polish_patience: how long and how patiently (module docstring); restarts: rollouts after a failed one, sampling the actor at
     every step (`service.agent.rollout`; `auto` runs none, its later stages take over), along the approach choice's
     alternatives where `switch_approach`; offset_aims: aim points beside k (`service.agent.scripted.AIMS`; off: k
     alone)."""
@@ -119,13 +129,17 @@ class AugmentPlanner:
 
     def __init__(self, similarity_gate: float | None = DEFAULT_GATE, max_steps: int = MAX_STEPS,
                  patience: int = PATIENCE, params: FusionParams | None = None, smooth: bool = DEFAULT_SMOOTH,
-                 restarts: int = RESTARTS, switch_approach: bool = True, offset_aims: bool = True, **overrides: Any):
+                 restarts: int = RESTARTS, switch_approach: bool = True, offset_aims: bool = True,
+                 polish_s: float = POLISH_S, polish_patience: int = POLISH_PATIENCE, **overrides: Any):
         self.restarts = check_restarts(restarts)
         self.switch_approach = bool(switch_approach)
         self.aims = AIMS if offset_aims else AIMS[:1]
         self.similarity_gate = None if similarity_gate is None else float(similarity_gate)
         self.max_steps, self.patience = int(max_steps), int(patience)
         self.smooth = bool(smooth)
+        if polish_s < 0 or polish_patience < 0:
+            raise ValueError("polish_s and polish_patience must be >= 0")
+        self.polish_s, self.polish_patience = float(polish_s), int(polish_patience)
         params = params or FusionParams()
         self.params = dataclasses.replace(params, **overrides) if overrides else params
 
@@ -159,7 +173,12 @@ class AugmentPlanner:
         result = rollout.run(scene, world, max(0.0, deadline - time.monotonic()), seed, restarts=self.restarts,
                              switch_approach=self.switch_approach, aims=self.aims)
         if result.success and self.smooth:
-            shortcut_result(result, world, deadline - SMOOTH_RESERVE_S)
+            end = deadline - SMOOTH_RESERVE_S
+            if self.polish_s > 0:
+                shortcut_result(result, world, min(time.monotonic() + self.polish_s, end),
+                                rng=np.random.default_rng(seed), patience=self.polish_patience)
+            else:
+                shortcut_result(result, world, end)
         result.planning_time_s = time.monotonic() - t0
         result.timing["total"] = result.planning_time_s
         if retrieved is not None:

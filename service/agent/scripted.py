@@ -11,9 +11,10 @@ Two parts:
    - clearance (cheap, no IK): the hand (`HandProxy`: the tool-rigid links at a tool pose) must be clear of
      every obstacle, at the world's margin, at the cutting pose and at `STRAIGHT_IN` points back along the
      approach up to the pre-cut point (the straight-in motion); what it still touches within
-     `CLEAR_MARGIN` is the candidate's clearance penalty. Poses whose hand surely touches an obstacle are
-     dropped first without the simulator (`HandProxy.surely_touching`: spheres inside the hand against the
-     scene's primitives), the same poses Bullet's contact pass would drop, in dense clutter most of them.
+     `CLEAR_MARGIN` is the candidate's clearance penalty. Poses whose hand surely touches an obstacle at the
+     cutting pose are dropped first without the simulator (`HandProxy.surely_touching`: spheres inside the hand
+     against the scene's primitives): Bullet's contact pass would drop them there, and in dense clutter they are
+     most of the candidates.
    - reachability: in order of `cost` (clearance penalty, |theta|), IK of the cutting and the pre-cut pose
      seeded at the start (then the rest pose), both configurations inside the joint limits and collision-free,
      the cutting one in the goal region; the joint segment pre-cut -> cut collision-free.
@@ -365,8 +366,9 @@ def _scored_candidates(world, frame: TargetFrame, aim: tuple[float, float, float
     rotations = quat_to_matrix(quats)
     backs = -rotations[:, :, 2]
     aim_cost = AIM_COST * float(np.linalg.norm(aim))
-    # most poses of dense clutter put the hand into an obstacle: flag those that surely do without Bullet (the
-    # same poses are rejected, ~5x cheaper), and run Bullet's contact pass on the rest as before
+    # most poses of dense clutter put the hand into an obstacle at k: flag those that surely do without Bullet (the
+    # same poses are rejected, ~5x cheaper; the other straight-in points see far fewer poses), and run Bullet's
+    # contact pass on the rest as before
     touching = proxy.surely_touching(np.broadcast_to(k, backs.shape), rotations, arrays, world.margin)
     with world.robot_parked():
         for (theta, tilt, psi), quat, back, surely in zip(params, quats, backs, touching):

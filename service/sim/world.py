@@ -320,8 +320,8 @@ class World:
             oerr = quat_angle(pose.quaternion, quaternion)
             if perr <= IK_POSITION_TOL and oerr <= IK_ORIENTATION_TOL:
                 # A converged answer outside the limits is final: refining from it clipped into the limits never
-                # converged inside them (0 of 14,931 successes in the choices and plans of 30 v2 experience and
-                # 60 v2 train scenes came after such an answer), and the rounds cost ~2 ms per failing IK.
+                # converged inside them (0 of 14,931 successes, in the approach choices of 30 v2 experience scenes
+                # and the RL plans of 60 v2 train scenes, came after such an answer); the rounds cost ~2 ms a call.
                 ok = self.spec.within_limits(q)
                 return IKSolution(q, ok, IKReason.ok if ok else IKReason.joint_limits, perr, oerr)
             if best is None or perr < best.position_error:

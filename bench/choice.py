@@ -17,12 +17,14 @@ against `HandProxy.touches` at the World's margin): poses flagged, poses Bullet 
 finds clear (must be 0), and the time of each over all candidates.
 
 Writes `<out>/choice.jsonl` (one record per scene: the phases, the counts of `scripted.Choice` and the chosen
-approach, so that two trees' choices can be compared scene by scene) and `<out>/summary.json`, and prints the
-table (median, mean and p90 of each phase, ms).
+approach, so that two trees' choices can be compared scene by scene), `<out>/choice.csv` (the same without the
+approach), `<out>/choice.png` (box plots of the phases) and `<out>/summary.json`, and prints the table (median, mean
+and p90 of each phase, ms).
 """
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import time
 from contextlib import contextmanager
@@ -77,6 +79,33 @@ def _hand_check(world) -> dict:
             "hand_bullet_s": round(time.perf_counter() - t, 5)}
 
 
+def _write_csv(rows: list[dict], path: Path) -> None:
+    fields = [k for k in rows[0] if k != "approach"] if rows else ["scene_id"]
+    with path.open("w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _plot(rows: list[dict], path: Path, title: str) -> None:
+    """Box plots (5-95 %) of each phase's time per scene, ms."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.boxplot([[1e3 * r[k] for r in rows] for k in PHASES], whis=(5, 95), showfliers=False)
+    ax.set_xticks(range(1, len(PHASES) + 1))
+    ax.set_xticklabels(PHASES)
+    ax.set_ylabel("ms per scene (unhurried choice)")
+    ax.grid(axis="y", alpha=0.3)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from service.agent import scripted
     from service.baselines.ompl_planners import HandProxy, hand_proxy
@@ -112,25 +141,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"[{i + 1}/{len(paths)}] {scene.id}: {1e3 * acc['total']:.0f} ms, reached {choice.reached}",
               flush=True)
     (out / "choice.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    _write_csv(rows, out / "choice.csv")
     table = {k: {"median_ms": 1e3 * float(np.median([r[k] for r in rows])),
                  "mean_ms": 1e3 * float(np.mean([r[k] for r in rows])),
                  "p90_ms": 1e3 * float(np.percentile([r[k] for r in rows], 90))} for k in PHASES}
-    summary = {"scenes": args.scenes, "n": len(rows), "reached": sum(r["reached"] for r in rows), "table": table}
+    flagged, touching, false_flags = (sum(r[f"hand_{k}"] for r in rows) for k in ("flagged", "touching", "false_flags"))
+    summary = {"scenes": args.scenes, "n": len(rows), "reached": sum(r["reached"] for r in rows), "table": table,
+               "hand": {"flagged": flagged, "touching": touching, "false_flags": false_flags}}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _plot(rows, out / "choice.png", f"approach choice by phase, {args.scenes} ({len(rows)} scenes)")
     print(f"\n{args.scenes}: {len(rows)} scenes, the dry run reached on {summary['reached']}\n")
     print("| phase | median ms | mean ms | p90 ms |\n|---|---:|---:|---:|")
-    for k, s in table.items():
-        print(f"| {k} | {s['median_ms']:.1f} | {s['mean_ms']:.1f} | {s['p90_ms']:.1f} |")
-    flagged, touching = (sum(r[f"hand_{k}"] for r in rows) for k in ("flagged", "touching"))
-    false_flags = sum(r["hand_false_flags"] for r in rows)
+    for k, v in table.items():
+        print(f"| {k} | {v['median_ms']:.1f} | {v['mean_ms']:.1f} | {v['p90_ms']:.1f} |")
     print(f"\nhand pre-filter on the candidate poses at k ({sum(r['hand_poses'] for r in rows)} poses): flagged "
           f"{flagged} of the {touching} Bullet finds touching ({100 * flagged / max(1, touching):.0f} %), "
           f"{false_flags} flagged that Bullet finds clear; per scene (median) "
           f"{1e3 * np.median([r['hand_filter_s'] for r in rows]):.1f} ms against Bullet's "
           f"{1e3 * np.median([r['hand_bullet_s'] for r in rows]):.1f} ms")
-    summary["hand"] = {"flagged": flagged, "touching": touching, "false_flags": false_flags}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"\nwrote {out / 'choice.jsonl'}, {out / 'summary.json'}")
+    print(f"\nwrote {out / 'choice.jsonl'}, {out / 'choice.csv'}, {out / 'choice.png'}, {out / 'summary.json'}")
     return 0
 
 

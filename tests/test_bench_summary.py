@@ -178,3 +178,17 @@ def test_the_harness_refuses_an_option_a_planner_does_not_take(capsys, tmp_path)
     with pytest.raises(SystemExit):
         main(["--scenes", str(scenes), "--planners", "original[restart=0]", "--limit", "1", "--out", str(tmp_path)])
     assert "original[restart=0]" in capsys.readouterr().err
+
+
+def test_the_choice_benchmark_writes_its_files_and_the_hand_prefilter_never_disagrees_with_bullet(tmp_path, capsys):
+    from bench.choice import main
+
+    scenes = Path(__file__).parent.parent / "data" / "scenes-v2" / "experience"
+    assert main(["--scenes", str(scenes), "--limit", "2", "--out", str(tmp_path)]) == 0
+    rows = [json.loads(line) for line in (tmp_path / "choice.jsonl").read_text().splitlines()]
+    assert [r["scene_id"] for r in rows] == ["experience-0000", "experience-0001"]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["n"] == 2 and summary["hand"]["false_flags"] == 0 and summary["hand"]["flagged"] > 0
+    assert all(r["total"] >= r["hand"] and r["total"] >= r["dry_run"] > 0 for r in rows)
+    assert (tmp_path / "choice.csv").read_text().count("\n") == 3 and (tmp_path / "choice.png").stat().st_size > 0
+    assert "| total |" in capsys.readouterr().out

@@ -315,7 +315,8 @@ def test_inner_spheres_lie_inside_the_hand_and_flag_only_poses_bullet_finds_touc
             c.resetBasePositionAndOrientation(proxy.body, pos, orn)  # tool frame = world frame
             for x, y, z, r in spheres:
                 c.resetBasePositionAndOrientation(probe, [x, y, z], [0, 0, 0, 1])
-                depth = min(cp[8] for link in proxy.rigid_links for cp in c.getClosestPoints(probe, proxy.body, 0.0, -1, link))
+                depth = min(cp[8] for link in proxy.rigid_links
+                            for cp in c.getClosestPoints(probe, proxy.body, 0.0, -1, link))
                 assert depth + 1e-3 <= -r + 2e-4  # the centre is at least r inside a tool-rigid link
         finally:
             c.removeBody(probe)

@@ -353,15 +353,16 @@ class HandProxy:
         Bullet's own tolerance). No simulator call: a pose it flags is one `penetrations` would find touching,
         and in dense clutter it flags most of those at a fraction of the cost (`python -m bench.choice`: of the
         approach choice's candidate poses at k, on 100 v2 `experience` scenes 86 % of those Bullet finds touching
-        and on 100 v2 `train` scenes 69 %, none that Bullet finds clear; 7.8 against 41.9 ms and 6.0 against
-        20.9 ms per scene). False where it cannot tell."""
+        and on 100 v2 `train` scenes 69 %, none that Bullet finds clear; 6.7 against 36.5 ms and 5.5 against
+        20.1 ms per scene, docs/results/choice-v2-*). False where it cannot tell."""
         positions, rotations = np.asarray(positions, float), np.asarray(rotations, float)
         hit = np.zeros(len(positions), bool)
         if not len(positions):
             return hit
         mid = positions.mean(axis=0)
         spread = float(np.max(np.linalg.norm(positions - mid, axis=1)))
-        hand = float(np.max(np.linalg.norm(self.inner_spheres[:, :3], axis=1) + self.inner_spheres[:, 3], initial=0.0))
+        hand = float(np.max(np.linalg.norm(self.inner_spheres[:, :3], axis=1) + self.inner_spheres[:, 3],
+                            initial=0.0))
         obstacles = obstacles.near(mid, spread + hand + margin)
         for c, r in zip(self.inner_spheres[:, :3], self.inner_spheres[:, 3]):
             live = np.flatnonzero(~hit)
@@ -380,9 +381,9 @@ class HandProxy:
 
 INNER_SPHERES = 16
 """Spheres inside the hand's collision shapes that `HandProxy.surely_touching` tests, the largest cover first. On the
-576 candidate poses of each of the first 30 v2 `experience` scenes, 6 / 8 / 12 / 16 of them flagged 10,992 /
-11,110 / 12,676 / 14,846 poses in 3.8 / 5.0 / 6.3 / 7.0 ms per scene: each pose a sphere more flags saves a ~30 us
-Bullet pass."""
+576 candidate poses at k of each of the first 30 v2 `experience` scenes (a one-off loop, `runs/s17/st_time.py`, not
+committed), 6 / 8 / 12 / 16 / 24 of them flagged 10,803 / 10,923 / 12,488 / 14,695 / 15,325 poses in 4.0 / 4.7 / 6.2 /
+7.2 / 8.9 ms per scene; each pose flagged saves a ~30 us Bullet pass, so 16 cost least in all."""
 INNER_SPACING = 0.01
 """Grid spacing (m) of the candidate sphere centres inside each collision hull."""
 SURE_TOL = 1e-3

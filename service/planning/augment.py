@@ -120,8 +120,8 @@ class AugmentPlanner:
     """The augment agent as a `StepPlanner` (registry name "augment").
 
     similarity_gate: module docstring; params / overrides: `FusionParams` (tau, epsilon, max_step_s); smooth:
-    shortcut a successful path, polish_s / polish_patience: how long and how patiently (module docstring); restarts: rollouts after a failed one, sampling the actor at
-    every step (`service.agent.rollout`; `auto` runs none, its later stages take over), along the approach choice's
+    shortcut a successful path, polish_s / polish_patience: how long and how patiently (module docstring);
+    restarts: rollouts after a failed one, sampling the actor at every step (`service.agent.rollout`; `auto` runs none, its later stages take over), along the approach choice's
     alternatives where `switch_approach`; offset_aims: aim points beside k (`service.agent.scripted.AIMS`; off: k
     alone)."""
 

@@ -15,9 +15,9 @@ With "approach" the observation's tool pose is also taken from the chosen approa
 `chosen` (the whole `scripted.Choice`, its dry run included) and `chosen_approach` are memoised per scene content,
 World margin, goal region and aim points (choose_approach is deterministic, and costs 0.03-0.7 s a scene,
 `bench/choice.py`; whether its dry run reached depends on the goal region, which a request may make stricter): a
-training worker meets each scene many
-times, a robot calling `/v1/step` once per move, and `auto`'s augment agent finds the choice `auto` made. The
-benchmark harness calls `forget_choices` before every plan, so that each plan pays for its own choice.
+training worker meets each scene many times, a robot calling `/v1/step` once per move, and `auto`'s augment agent
+finds the choice `auto` made. The benchmark harness calls `forget_choices` before every plan, so that each plan pays
+for its own choice.
 """
 from __future__ import annotations
 

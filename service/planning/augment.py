@@ -54,15 +54,13 @@ import dataclasses
 import time
 from typing import Any
 
-import numpy as np
-
 from service.agent.rollout import (MAX_STEPS, PATIENCE, RESTARTS, PolicyRollout, StepContext, StepDecision,
                                    check_restarts)
 from service.agent.scripted import AIMS
 from service.experience.experience import Experience
 from service.fusion.reconstruct import FusionParams, reconstruct_action
 from service.scene.models import PlanResult, Scene
-from service.sim.shortcut import SMOOTH_RESERVE_S, shortcut_result
+from service.sim.shortcut import SMOOTH_RESERVE_S, polish_result
 
 DEFAULT_GATE: float | None = None
 """Similarity below which no reconstruction is done; None: off (see the module docstring; measured by the
@@ -121,9 +119,9 @@ class AugmentPlanner:
 
     similarity_gate: module docstring; params / overrides: `FusionParams` (tau, epsilon, max_step_s); smooth:
     shortcut a successful path, polish_s / polish_patience: how long and how patiently (module docstring);
-    restarts: rollouts after a failed one, sampling the actor at every step (`service.agent.rollout`; `auto` runs none, its later stages take over), along the approach choice's
-    alternatives where `switch_approach`; offset_aims: aim points beside k (`service.agent.scripted.AIMS`; off: k
-    alone)."""
+    restarts: rollouts after a failed one, sampling the actor at every step (`service.agent.rollout`; `auto` runs
+    none, its later stages take over), along the approach choice's alternatives where `switch_approach`;
+    offset_aims: aim points beside k (`service.agent.scripted.AIMS`; off: k alone)."""
 
     name = "augment"
 
@@ -173,12 +171,8 @@ class AugmentPlanner:
         result = rollout.run(scene, world, max(0.0, deadline - time.monotonic()), seed, restarts=self.restarts,
                              switch_approach=self.switch_approach, aims=self.aims)
         if result.success and self.smooth:
-            end = deadline - SMOOTH_RESERVE_S
-            if self.polish_s > 0:
-                shortcut_result(result, world, min(time.monotonic() + self.polish_s, end),
-                                rng=np.random.default_rng(seed), patience=self.polish_patience)
-            else:
-                shortcut_result(result, world, end)
+            polish_result(result, world, deadline - SMOOTH_RESERVE_S, self.polish_s, seed=seed,
+                          patience=self.polish_patience)
         result.planning_time_s = time.monotonic() - t0
         result.timing["total"] = result.planning_time_s
         if retrieved is not None:

@@ -48,14 +48,12 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
-
 from service.agent.extension import chosen
 from service.baselines.ompl_planners import EXPERIENCE_GOALS, OmplPlanner
 from service.planning.augment import AugmentPlanner
 from service.scene.models import PlanResult, Scene
 from service.sim.checker import tool_path_length
-from service.sim.shortcut import SMOOTH_RESERVE_S, shortcut_result
+from service.sim.shortcut import SMOOTH_RESERVE_S, polish_result
 
 AUGMENT_SHARE = 0.6
 """Share of the budget the choice and the augment agent may use together. On a fast machine it rarely bound (the
@@ -184,13 +182,8 @@ class AutoPlanner:
     def _shorten(self, result: PlanResult, world, choice, deadline: float, seed: int) -> None:
         """Shortcut an augment or demonstration plan in place: with `polish` as the sampler stage shortens its
         first solution (its patience, for at most `polish_s`), else the augment agent's greedy pass."""
-        if not self.polish:
-            shortcut_result(result, world, deadline - SMOOTH_RESERVE_S)
-            return
-        opts = self.sampler.options
-        shortcut_result(result, world, min(time.monotonic() + self.polish_s, deadline - SMOOTH_RESERVE_S),
-                        goals=choice.cutting_configurations, rng=np.random.default_rng(seed),
-                        patience=opts.shortcut_patience)
+        polish_result(result, world, deadline - SMOOTH_RESERVE_S, self.polish_s if self.polish else 0.0,
+                      goals=choice.cutting_configurations, seed=seed, patience=self.sampler.options.shortcut_patience)
 
     def _demonstration(self, scene: Scene, choice, world, deadline: float, seed: int) -> PlanResult:
         """The choice's dry run that reached the cutting pose as a plan, shortened (`_shorten`)."""

@@ -216,3 +216,15 @@ def shortcut_result(result: PlanResult, world: World, deadline: float, *, goals:
             result.path_length_m = length
     result.timing["smoothing"] = short.seconds
     result.details["smoothing"] = info
+
+
+def polish_result(result: PlanResult, world: World, deadline: float, polish_s: float, *, patience: int,
+                  seed: int, goals: Sequence[np.ndarray] = ()) -> None:
+    """`shortcut_result` of a successful plan for at most `polish_s` (and not past `deadline`): the greedy pass, goal
+    switching among `goals`, partial shortcuts until `patience` tries in a row fail (drawn from a generator seeded
+    by `seed`); with `polish_s` 0 the greedy pass alone, up to `deadline`."""
+    if polish_s > 0:
+        shortcut_result(result, world, min(time.monotonic() + polish_s, deadline), goals=goals,
+                        rng=np.random.default_rng(seed), patience=patience)
+    else:
+        shortcut_result(result, world, deadline)

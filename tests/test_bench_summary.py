@@ -4,6 +4,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 import pytest
 
 from bench.planners import _load_done, markdown_table, summarize, summarize_records, wilson_interval, write_summary
@@ -192,3 +194,63 @@ def test_the_choice_benchmark_writes_its_files_and_the_hand_prefilter_never_disa
     assert all(r["total"] >= r["hand"] and r["total"] >= r["dry_run"] > 0 for r in rows)
     assert (tmp_path / "choice.csv").read_text().count("\n") == 3 and (tmp_path / "choice.png").stat().st_size > 0
     assert "| total |" in capsys.readouterr().out
+
+
+def test_a_pose_action_lands_the_tool_on_the_commanded_pose():
+    from bench.transit import pose_action
+    from service.agent.observation import GAMMA, LAMBDA, action_to_world
+    from service.scene.frames import scene_frame
+    from service.scene.geometry import quat_angle
+    from service.scene.models import load_scene
+    from service.sim.world import PLANNING
+
+    scene = load_scene(str(Path(__file__).parent.parent / "data" / "scenes-v2" / "train" / "train-0000.json"))
+    with PLANNING.build(scene) as world:
+        frame = scene_frame(scene)
+        q = np.asarray(scene.start_joints, float)
+        # a turn SLERP(GAMMA) alone would cover only 30 % of, and a 2 cm move
+        target = world.fk(q + np.array([0.05, 0.04, -0.03, 0.06, 0.1, -0.08, 0.12]))
+        now = world.fk(q)
+        assert quat_angle(now.quaternion, target.quaternion) > 0.1
+        dp, q_target = action_to_world(frame, pose_action(frame, now, target, GAMMA, LAMBDA))
+        ex = world.execute(q, dp, q_target, LAMBDA, GAMMA)
+        assert ex.valid
+        assert np.linalg.norm(ex.pose.position - target.position) < 1e-3
+        assert quat_angle(ex.pose.quaternion, target.quaternion) < 1e-2
+
+
+def test_the_transit_benchmark_follows_a_planner_path_and_writes_its_files(tmp_path, capsys):
+    from bench.transit import FOLLOWERS, SPACING, main
+
+    scenes = Path(__file__).parent.parent / "data" / "scenes-v2" / "train"
+    assert main(["--scenes", str(scenes), "--planner", "ompl:rrtconnect", "--limit", "1", "--out", str(tmp_path)]) == 0
+    rows = [json.loads(line) for line in (tmp_path / "transit.jsonl").read_text().splitlines()]
+    assert [r["follower"] for r in rows] == list(FOLLOWERS)
+    by = {r["follower"]: r for r in rows}
+    # commanding the planner's own poses, with its postures as IK seeds, retraces its collision-free path
+    assert by["poses_posture"]["reached"] and by["poses_posture"]["refused"] == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["n"] == 1 and summary["followers"]["poses_posture"]["reached"] == 1
+    assert (tmp_path / "transit.csv").read_text().count("\n") == 5 and (tmp_path / "transit.png").stat().st_size > 0
+    assert "| poses_posture | 1 / 1 |" in capsys.readouterr().out
+
+
+def test_the_pose_follower_commands_every_waypoint_and_poses_a_step_apart():
+    from bench.transit import SPACING, TURN, planner_poses
+    from service.scene.geometry import quat_angle
+    from service.scene.models import load_scene
+    from service.sim.world import PLANNING
+
+    scene = load_scene(str(Path(__file__).parent.parent / "data" / "scenes-v2" / "train" / "train-0000.json"))
+    with PLANNING.build(scene) as world:
+        q0 = np.asarray(scene.start_joints, float)
+        path = np.array([q0, q0 + [0.3, 0.1, 0.0, 0.2, 0.0, 0.1, 0.0], q0 + [0.3, 0.3, -0.2, 0.3, 0.4, 0.1, -0.5]])
+        poses, configs = planner_poses(world, path)
+        for waypoint in path[1:]:
+            assert min(np.abs(configs - waypoint).max(axis=1)) < 1e-12
+        previous = world.fk(q0)
+        for pose in poses:
+            # at most one 0.01 rad interpolation step past the thresholds
+            assert np.linalg.norm(pose.position - previous.position) < SPACING + 0.01
+            assert quat_angle(pose.quaternion, previous.quaternion) < TURN + 0.03
+            previous = pose

@@ -321,6 +321,9 @@ class HandProxy:
         st = client.getLinkState(self.body, tool, computeForwardKinematics=True)
         self._tool_inv = client.invertTransform(st[4], st[5])
         self.inner_spheres = _inner_spheres(self)
+        # obstacles farther than this (plus the margin) from every queried tool position cannot touch the spheres
+        self.inner_reach = float(np.max(np.linalg.norm(self.inner_spheres[:, :3], axis=1) + self.inner_spheres[:, 3],
+                                        initial=0.0))
         self.park()
 
     def park(self) -> None:
@@ -361,9 +364,7 @@ class HandProxy:
             return hit
         mid = positions.mean(axis=0)
         spread = float(np.max(np.linalg.norm(positions - mid, axis=1)))
-        hand = float(np.max(np.linalg.norm(self.inner_spheres[:, :3], axis=1) + self.inner_spheres[:, 3],
-                            initial=0.0))
-        obstacles = obstacles.near(mid, spread + hand + margin)
+        obstacles = obstacles.near(mid, spread + self.inner_reach + margin)
         for c, r in zip(self.inner_spheres[:, :3], self.inner_spheres[:, 3]):
             live = np.flatnonzero(~hit)
             if not len(live):

@@ -162,6 +162,25 @@ def test_known_cutting_configurations_start_the_goal_set_where_they_pass_its_tes
             assert w.is_cutting_pose(q) and valid(q)
 
 
+def test_a_local_search_the_arm_cannot_follow_starts_afresh():
+    """On experience-0035 (v2) with the shipped base's experience as hints, the local search around the least-blocked
+    poses once drifted among poses the hand clears and no IK reaches: its first cutting configuration came after
+    3,535 poses (2.2 s). Dropping the kept poses after ELITE_MISSES such poses in a row finds one within 900."""
+    import time
+
+    from service.baselines.ompl_planners import experience_cutting_poses
+
+    scene = load_scene(str(Path(__file__).parent.parent / "data" / "scenes-v2" / "experience" / "experience-0035.json"))
+    context = PlanContext.local()
+    w = context.world(scene)
+    rng = np.random.default_rng(0)
+    hints = experience_cutting_poses(context.retrieve(scene).experience, 16, rng, w.goal)
+    t = time.perf_counter()
+    gs = sample_cutting_goals(w, rng, t + 20.0, t + 20.0, OmplOptions(max_goals=1), lambda q: not w.in_collision(q),
+                              hints)
+    assert len(gs.goals) == 1 and gs.poses < 1500
+
+
 def test_goal_samples_cover_the_checkers_region_not_only_its_centre(empty_scene):
     """After the grid at the region's centre, goals are drawn from the whole tolerance region: tools off k and
     approaches tilted toward v_b1, every one inside the region the checker accepts (and a stricter one when the

@@ -468,6 +468,13 @@ fifth of the verified cutting configurations of the v2 split approach from beyon
 _PSI_GRID = tuple(i * math.pi / 4 for i in range(-3, 5))
 ELITE = 8
 """Blocked poses kept for the local search: those whose hand penetrates the obstacles least."""
+ELITE_MISSES = 8
+"""Local-search poses in a row that cleared the hand but reached no cutting configuration, after which the kept
+blocked poses are dropped and the local search starts again from the poses drawn next. Measured with the sampler
+alone at the AORRTC baseline's deadlines (0.5 s soft, 1.2 s hard; December 24 night, `runs/s18/goalfail.py`, not
+committed): on v2 `experience`, 3 seeds each, the samplings that found no goal went from 2 to 0 with experience
+hints (experience-0035; 0 at 16 as well, 1 at 32 on that scene) and stayed 0 without; on the first 100 v2 `train`
+scenes, 2 seeds, from 1 to 0 with hints; median sampling times within 5 ms, the old split's `experience` unchanged."""
 LOCAL_SIGMA = (0.08, 0.12)
 """Local search steps (rad) in approach angle and roll around a kept blocked pose."""
 LOCAL_TILT_SIGMA = 0.03
@@ -489,9 +496,12 @@ def sample_cutting_goals(world: World, rng: np.random.Generator, soft_deadline: 
     before IK; otherwise IK is tried from the start configuration, the rest pose and a random configuration
     (after the grid, a goal found earlier replaces the rest pose half of the time), and the first solution
     that is in the goal region (`World.is_cutting_pose`), valid and not within `opts.goal_min_separation` of a
-    kept one is kept. `hints` (e.g. `experience_cutting_poses`) are tried before the grid. `known` configurations
-    (e.g. those `auto`'s approach choice solved) are kept first, each where it is in the goal region, valid and
-    separated from those kept (no hand test: they are configurations, not poses)."""
+    kept one is kept. With `opts.goal_local_search`, half the poses after the grid perturb one of the ELITE
+    least-blocked poses seen; after ELITE_MISSES of those in a row cleared the hand and reached nothing, the kept
+    poses are dropped (the search had drifted where the hand fits and the arm does not). `hints` (e.g.
+    `experience_cutting_poses`) are tried before the grid. `known` configurations (e.g. those `auto`'s approach
+    choice solved) are kept first, each where it is in the goal region, valid and separated from those kept (no hand
+    test: they are configurations, not poses)."""
     scene = world.scene
     frame = scene_frame(scene)
     spec = world.spec
@@ -502,6 +512,7 @@ def sample_cutting_goals(world: World, rng: np.random.Generator, soft_deadline: 
     obstacles = frozenset(world.obstacle_bodies)
     goals: list[np.ndarray] = []
     elite: list[tuple[float, CuttingPose]] = []  # (penetration, pose) of the least-blocked poses
+    misses = 0  # local-search poses in a row that cleared the hand and reached no cutting configuration
     stats = dict(poses=0, hand_rejected=0, attempts=0, ik_failures=0, rejected_collision=0,
                  rejected_posture=0, duplicates=0)
     t0 = time.perf_counter()
@@ -517,10 +528,12 @@ def sample_cutting_goals(world: World, rng: np.random.Generator, soft_deadline: 
                 break
             i = stats["poses"]
             stats["poses"] += 1
+            parent = None
             if i < len(grid):
                 pose = grid[i]
             elif opts.goal_local_search and elite and rng.random() < 0.5:
-                pose = perturbed_cutting_pose(rng, elite[int(rng.integers(len(elite)))][1], world.goal)
+                parent = elite[int(rng.integers(len(elite)))]
+                pose = perturbed_cutting_pose(rng, parent[1], world.goal)
             else:
                 pose = random_cutting_pose(rng, world.goal)
             position, quat = pose.tool_pose(frame, scene.k)
@@ -532,6 +545,7 @@ def sample_cutting_goals(world: World, rng: np.random.Generator, soft_deadline: 
                     elite.sort(key=lambda e: e[0])
                     del elite[ELITE:]
                 continue
+            reached = False  # a valid cutting configuration of this pose (kept, or one near a kept one)
             second = goals[int(rng.integers(len(goals)))] if goals and i >= len(grid) and rng.random() < 0.5 \
                 else rest
             for seed_q in (start, second, rng.uniform(lo, hi)):
@@ -551,9 +565,18 @@ def sample_cutting_goals(world: World, rng: np.random.Generator, soft_deadline: 
                     continue
                 if any(np.linalg.norm(q - g) < opts.goal_min_separation for g in goals):
                     stats["duplicates"] += 1
+                    reached = True
                     continue
                 goals.append(q)
+                reached = True
                 break  # one configuration per pose; move on to another pose
+            if parent is not None:
+                # a local search can drift among poses the hand clears and no IK reaches (experience-0035: 0 goals in
+                # 2,300 poses, 750 IK tries): after ELITE_MISSES such poses in a row it starts afresh
+                misses = 0 if reached else misses + 1
+                if misses >= ELITE_MISSES:
+                    elite.clear()
+                    misses = 0
     finally:
         proxy.park()
     return GoalSampling(goals=goals, time_s=time.perf_counter() - t0, known=n_known, **stats)

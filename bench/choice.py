@@ -33,6 +33,8 @@ from typing import Sequence
 
 import numpy as np
 
+from bench.plots import save_figure
+
 PHASES = ("total", "hand", "ik", "collision", "dry_run")
 
 
@@ -101,9 +103,7 @@ def _plot(rows: list[dict], path: Path, title: str) -> None:
     ax.set_ylabel("ms per scene (unhurried choice)")
     ax.grid(axis="y", alpha=0.3)
     ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -45,6 +45,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from bench.plots import save_figure
+
 FOLLOWERS = ("choice", "planner_cut", "poses", "poses_posture")
 SPACING = 0.02
 """Tool travel (m) between the planner's poses the pose followers command (below LAMBDA on every axis)."""
@@ -211,9 +213,7 @@ def _plot(summary: dict, path: Path, title: str) -> None:
     ax.set_ylabel(f"reached the cutting pose (% of {n} scenes)")
     ax.set_title(title, fontsize=9)
     ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -275,7 +275,7 @@ def test_augment_plan_is_deterministic_and_consistent_with_the_checker(open_scen
     assert raw.joint_path[-1] == pytest.approx(a.joint_path[-1]) and len(raw.joint_path) == sm["raw_waypoints"]
     greedy = AugmentPlanner(max_steps=20, max_step_s=60.0, polish_s=0.0).plan(  # the greedy pass alone
         open_scene, budget_s=120.0, seed=3, context=_context(actor_path, [exp]))
-    assert greedy.details["smoothing"]["accepted"]["partial"] == 0 < sm["accepted"]["partial"] + 1
+    assert greedy.details["smoothing"]["accepted"]["partial"] == 0 < sm["accepted"]["partial"]
     assert a.path_length_m <= greedy.path_length_m + 1e-12 and check_plan(open_scene, greedy.joint_path).success
     with pytest.raises(ValueError, match="polish"):
         AugmentPlanner(polish_s=-1.0)

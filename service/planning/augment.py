@@ -78,6 +78,7 @@ mean tool path 0.4150 / 0.3997 / 0.3979 / 0.3964 m, median time 0.153 / 0.175 / 
 POLISH_PATIENCE = 20
 """Partial shortcuts failing in a row after which shortcutting stops (`service.sim.shortcut`; `POLISH_S`)."""
 
+
 class AugmentChooser:
     """Per-step chooser (`service.planning.policy` protocol) of the augment agent for one experience.
 

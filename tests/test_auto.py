@@ -11,7 +11,8 @@ from test_fusion import _cell, _experience
 
 from service.baselines.ompl_planners import (CuttingPose, cutting_pose_from_local, experience_cutting_poses,
                                              region_limits)
-from service.planning.auto import AUGMENT_SHARE, POLISH_S, AutoPlanner
+from service.planning.auto import (AUGMENT_MIN_SHARE, AUGMENT_SHARE, POLISH_S, SAMPLER_RESERVE_S, AutoPlanner,
+                                   stage_end)
 from service.planning.context import ExperienceBase, PlanContext, run_plan
 from service.scene.frames import scene_frame
 from service.sim.checker import check_plan
@@ -142,7 +143,19 @@ def test_auto_skips_the_agent_where_the_demonstrators_dry_run_did_not_reach(tmp_
 
 
 @pytest.mark.parametrize("options", [{"augment_share": 0.0}, {"augment_share": 1.0}, {"polish_s": 0.0},
-                                     {"polish_s": -0.1}])
+                                     {"polish_s": -0.1}, {"sampler_reserve_s": -0.1}])
 def test_auto_refuses_stage_limits_that_leave_nothing(options):
     with pytest.raises(ValueError, match=next(iter(options))):
         AutoPlanner(**options)
+
+
+def test_the_sampler_keeps_its_reserve_of_short_budgets_and_the_share_binds_long_ones():
+    assert stage_end(2.0) == pytest.approx(AUGMENT_SHARE * 2.0)  # the budget the share was tuned at
+    assert stage_end(4.0) == pytest.approx(AUGMENT_SHARE * 4.0)
+    assert stage_end(1.0) == pytest.approx(1.0 - SAMPLER_RESERVE_S)
+    assert stage_end(0.5) == pytest.approx(AUGMENT_MIN_SHARE * 0.5)  # the reserve would leave the stages nothing
+    assert stage_end(1.0, sampler_reserve_s=0.0) == pytest.approx(AUGMENT_SHARE)
+    budgets = np.linspace(0.1, 5.0, 50)
+    ends = [stage_end(b) for b in budgets]
+    assert all(AUGMENT_MIN_SHARE * b - 1e-12 <= e <= AUGMENT_SHARE * b + 1e-12 for b, e in zip(budgets, ends))
+    assert all(e1 <= e2 for e1, e2 in zip(ends, ends[1:]))  # a longer budget never shortens the stages

@@ -5,10 +5,11 @@ Within one budget:
 1. **choice**: the cutting approach the augment agent observes (`service.agent.extension.chosen`, the
    demonstrator's `choose_approach`: hand clearance, IK reachability, then dry runs of its step rule in the
    planning World), made first and memoised, so that the agent's first step finds it. It may take until
-   `AUGMENT_SHARE` of the budget (`details.choice`: reached, dry_runs, truncated).
+   `stage_end` (`AUGMENT_SHARE` of a 2 s budget; shorter budgets keep `SAMPLER_RESERVE_S` for the sampler, down to
+   `AUGMENT_MIN_SHARE`) (`details.choice`: reached, dry_runs, truncated).
 2. **augment**: where the choice's dry run reached the cutting pose, the augment agent (`AugmentPlanner`: the SAC
-   policy reconstructed with the retrieved experience) for at most `AUGMENT_STEPS` steps, until `AUGMENT_SHARE` of
-   the budget. Its success ends the plan (`details.stage = "augment"`): the learned agent's short, direct motion,
+   policy reconstructed with the retrieved experience) for at most `AUGMENT_STEPS` steps, until `stage_end`. Its
+   success ends the plan (`details.stage = "augment"`): the learned agent's short, direct motion,
    shortened as the sampler's solution is (below; `details.smoothing`). Where the dry run did not reach (a choice
    out of time before a dry run reached included) the agent is not run (`details.augment.skipped`): it imitates
    that step rule, and on the tuning split it solved 3 of the 38 scenes where the step rule's dry run failed, with
@@ -58,7 +59,27 @@ from service.sim.shortcut import SMOOTH_RESERVE_S, polish_result
 AUGMENT_SHARE = 0.6
 """Share of the budget the choice and the augment agent may use together. On a fast machine it rarely bound (the
 stage took a median 0.25 s, p90 0.6 s, in the cross-validation of the module docstring); on the slow one 0.4
-instead solved 88 against 90 of 100 tuning scenes (README "auto")."""
+instead solved 88 against 90 of 100 tuning scenes (README "auto"). Tuned at the 2 s budget; shorter budgets give the
+stage less (`stage_end`)."""
+
+SAMPLER_RESERVE_S = 0.8
+"""Seconds of the budget the sampler stage keeps where the budget allows (`stage_end`): at 2 s the share binds
+(1.2 s either way), at 1 s the choice and the agent get 0.2 s instead of 0.6 s. On v2 `experience`
+(`--leave-one-out`, one command per budget, December 24 late evening, README "`auto` at other budgets") `auto` with
+the share alone solved 97-98 % at 1 s against AORRTC's 100 %: on two scenes a choice that reached nothing took its
+0.6 s and left the sampler 0.2 s."""
+
+AUGMENT_MIN_SHARE = 0.2
+"""Share of the budget the choice and the agent keep however short the budget (`stage_end`): with none, at 0.5 s
+`auto` was the sampler stage alone and solved 94 % of v2 `experience` against 96 % with this share and AORRTC's
+97 % (same command)."""
+
+
+def stage_end(budget_s: float, share: float = AUGMENT_SHARE, sampler_reserve_s: float = SAMPLER_RESERVE_S,
+              min_share: float = AUGMENT_MIN_SHARE) -> float:
+    """Seconds from the plan's start at which the choice and augment stages end: `share` of the budget, less where
+    the sampler would keep under `sampler_reserve_s`, but never under `min_share` of it."""
+    return max(min_share * budget_s, min(share * budget_s, budget_s - sampler_reserve_s))
 
 AUGMENT_STEPS = 30
 """Step limit of the augment stage (the augment planner alone has MAX_STEPS = 100). On the v2 `experience` split
@@ -104,18 +125,23 @@ on 35, shorter on none), the greedy pass alone 0.4051 m; `auto`'s median time 0.
 class AutoPlanner:
     name = "auto"
 
-    def __init__(self, augment_share: float = AUGMENT_SHARE, experience_goals: int = EXPERIENCE_GOALS,
+    def __init__(self, augment_share: float = AUGMENT_SHARE, sampler_reserve_s: float = SAMPLER_RESERVE_S,
+                 experience_goals: int = EXPERIENCE_GOALS,
                  augment_steps: int = AUGMENT_STEPS, sampler: str = SAMPLER, demonstration: bool = True,
                  dry_run_gate: bool = True, polish: bool = True, polish_s: float = POLISH_S, augment_restarts: int = 0,
                  **sampler_options):
-        """`demonstration`: a dry run of the choice that reached the cutting pose is the plan when the agent
+        """`augment_share`, `sampler_reserve_s`: where the choice and augment stages end (`stage_end`; a
+        `sampler_reserve_s` of 0 gives the share alone, as before December 24 late evening); `demonstration`: a dry run of the choice that reached the cutting pose is the plan when the agent
         fails; `dry_run_gate`: the augment agent runs only where that dry run reached; `polish`: the augment and
         demonstration plans are shortened as the sampler's are (greedy, goal switching among the choice's cutting
         configurations, partial shortcuts, for at most `polish_s`; else the greedy pass only); `augment_restarts`:
         the augment stage's restarts (`service.agent.rollout`), none by default: where the agent fails the dry run
         is already a plan, and the stages were tuned without them (module docstring)."""
-        if not 0.0 < augment_share < 1.0:
-            raise ValueError("augment_share must lie in (0, 1)")
+        if not AUGMENT_MIN_SHARE <= augment_share < 1.0:
+            raise ValueError(f"augment_share must lie in [{AUGMENT_MIN_SHARE}, 1)")
+        if not sampler_reserve_s >= 0.0:
+            raise ValueError("sampler_reserve_s must be >= 0 (0: the share alone)")
+        self.sampler_reserve_s = float(sampler_reserve_s)
         if not polish_s > 0.0:
             raise ValueError("polish_s must be positive (polish=False for the greedy pass alone)")
         self.augment_share = float(augment_share)
@@ -132,7 +158,7 @@ class AutoPlanner:
     def plan(self, scene: Scene, *, budget_s: float = 2.0, seed: int = 0, context) -> PlanResult:
         t0 = time.monotonic()
         deadline = t0 + float(budget_s)
-        share_end = t0 + self.augment_share * float(budget_s)
+        share_end = t0 + stage_end(float(budget_s), self.augment_share, self.sampler_reserve_s)
         world = context.world(scene)
         # the approach the augment agent observes (memoised: its first step finds it made)
         choice = chosen(world, deadline=share_end)

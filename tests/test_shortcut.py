@@ -86,3 +86,16 @@ def test_shortcut_stops_at_its_deadline(world):
     path = _detour(world)
     out = shortcut_tool_path(world, path, time.monotonic() - 1.0, rng=np.random.default_rng(0), patience=50)
     assert sum(out.tried.values()) == 0 and np.array_equal(out.joint_path, path)
+
+
+def test_partial_shortcuts_stop_after_max_draws_with_the_same_path_every_time(world):
+    path = _detour(world)
+
+    def run(max_draws):
+        return shortcut_tool_path(world, path, time.monotonic() + 30.0, rng=np.random.default_rng(3), patience=1000,
+                                  max_draws=max_draws)
+
+    few, again, more = run(5), run(5), run(60)
+    assert few.draws == 5 and more.draws == 60  # patience alone would have gone on
+    assert np.array_equal(few.joint_path, again.joint_path)  # a draw bound, not the clock, ended it
+    assert more.length_m <= few.length_m

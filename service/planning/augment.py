@@ -29,15 +29,16 @@ budget left, as the OMPL baselines simplify theirs. It changes neither success n
 waypoints returned; `details.smoothing` keeps the raw rollout's length and waypoint count. On the `experience`
 split it took the median tool path of successes from 0.390 m to 0.301 m (1.38x to 1.09x the straight line; old
 split, v1 pair). It is the greedy pass of `service.sim.shortcut`, then its partial shortcuts until
-`POLISH_PATIENCE` tries in a row fail, both within `POLISH_S` (`polish_s`; 0: the greedy pass alone, in the budget
-left). On December 18 the partial shortcuts were left out: they took the median time of v2 `experience` plans from
+`POLISH_PATIENCE` tries in a row fail or `POLISH_DRAWS` were drawn, both within `POLISH_S` (`polish_s`; 0: the greedy
+pass alone, in the budget left). On December 18 the partial shortcuts were left out: they took the median time of v2 `experience` plans from
 0.366 to 0.399 s against the 0.3 s the augment agent is asked to plan in; since the approach choice costs about half
 as much (December 24 evening, `bench/choice.py`), they fit (`POLISH_S`).
 
 Determinism: all randomness (actor samples, GMM draws) comes from the rollout's generator seeded by `seed`, so
 a plan is reproduced exactly when the budget is not binding (a step's rejection loop also stops at
 `FusionParams.max_step_s`, at its share of the time left and at the plan's deadline, which depend on the
-clock; so does how far shortcutting gets).
+clock; shortcutting is bounded by a number of draws, `POLISH_DRAWS`, and by the clock only as a safety net,
+`POLISH_S`).
 
 Result extras (`PlanResult.details`): `reconstruction` ("on", "gated", "no_experience"), `decisions`: one
 entry per step of the returned rollout `{"source", "rejections", "outcome", "in_risk_cell", "attempt"}` (and `cell`,
@@ -69,14 +70,27 @@ similarity study of `bench/ablations.py`)."""
 DEFAULT_SMOOTH = True
 """Shortcut a successful plan's joint path within the budget left (`shortcut_result`), as the OMPL baselines
 simplify theirs; the raw rollout's length stays in details["smoothing"]["raw_path_length_m"]."""
-POLISH_S = 0.05
-"""Time limit (s) of shortcutting a successful plan (the greedy pass and the partial shortcuts after it). On v2
-`experience`, `--leave-one-out`, one command (`python -m bench.planners --scenes data/scenes-v2/experience --split
-experience --planners 'augment[polish_s=0],augment[polish_s=0.03,polish_patience=60],augment,
-augment[polish_s=0.05,polish_patience=60]' --leave-one-out`, December 24 evening), on the 85 scenes all four solved:
-mean tool path 0.4150 / 0.3997 / 0.3979 / 0.3964 m, median time 0.153 / 0.175 / 0.177 / 0.193 s; success 85 % each."""
+POLISH_S = 0.2
+"""Time limit (s) of shortcutting a successful plan (the greedy pass and the partial shortcuts after it): a safety
+net for slow machines; `POLISH_DRAWS` ends the partial shortcuts first (on this machine it took a median 0.042 s,
+at most 0.125 s, below). The limit was 0.05 s from December 24 evening (on v2 `experience`, `--leave-one-out`, one
+command, `python -m bench.planners --scenes data/scenes-v2/experience --split experience --planners
+'augment[polish_s=0],augment[polish_s=0.03,polish_patience=60],augment,augment[polish_s=0.05,polish_patience=60]'
+--leave-one-out`, on the 85 scenes all four solved: mean tool path 0.4150 / 0.3997 / 0.3979 / 0.3964 m, median time
+0.153 / 0.175 / 0.177 / 0.193 s; success 85 % each). It bound on about half of the plans, so the path a plan
+returned depended on the clock, and the service's plan could differ from the harness's for the same seed
+(`tests/test_plan_parity.py` failed 1 run in 3)."""
 POLISH_PATIENCE = 20
-"""Partial shortcuts failing in a row after which shortcutting stops (`service.sim.shortcut`; `POLISH_S`)."""
+"""Partial shortcuts failing in a row after which shortcutting stops (`service.sim.shortcut`)."""
+POLISH_DRAWS: int | None = 40
+"""Partial shortcuts drawn after which shortcutting stops (None: no limit), so that the returned path depends on
+the seed alone where the plan's deadline and `POLISH_S` do not bind. With patience alone the shortcuts drew a median
+38 pairs, p90 86 (84 successful plans of old test-complex, v2 `experience` and v2 `train`, 30 scenes each,
+unhurried; `runs/s19/polish2.py`, not committed); within 0.05 s they drew a median 30, p90 48. On v2 `experience`
+(`--leave-one-out`, one command, `--planners 'augment[polish_s=0.05],augment[polish_s=0.2,polish_draws=40],
+augment[polish_s=0]'`, December 24 late evening), on the 85 scenes all three solved: mean tool path 0.4006 / 0.3983 /
+0.4150 m, shortcutting a median 0.049 / 0.042 / 0.014 s (p90 0.052 / 0.069 / 0.022 s); success 86 / 85 / 85 %,
+median time 0.305 / 0.335 / 0.315 s."""
 
 
 class AugmentChooser:
@@ -119,7 +133,8 @@ class AugmentPlanner:
     """The augment agent as a `StepPlanner` (registry name "augment").
 
     similarity_gate: module docstring; params / overrides: `FusionParams` (tau, epsilon, max_step_s); smooth:
-    shortcut a successful path, polish_s / polish_patience: how long and how patiently (module docstring);
+    shortcut a successful path, polish_s / polish_patience / polish_draws: how long, how patiently and how many
+    partial shortcuts (module docstring);
     restarts: rollouts after a failed one, sampling the actor at every step (`service.agent.rollout`; `auto` runs
     none, its later stages take over), along the approach choice's alternatives where `switch_approach`;
     offset_aims: aim points beside k (`service.agent.scripted.AIMS`; off: k alone)."""
@@ -129,16 +144,18 @@ class AugmentPlanner:
     def __init__(self, similarity_gate: float | None = DEFAULT_GATE, max_steps: int = MAX_STEPS,
                  patience: int = PATIENCE, params: FusionParams | None = None, smooth: bool = DEFAULT_SMOOTH,
                  restarts: int = RESTARTS, switch_approach: bool = True, offset_aims: bool = True,
-                 polish_s: float = POLISH_S, polish_patience: int = POLISH_PATIENCE, **overrides: Any):
+                 polish_s: float = POLISH_S, polish_patience: int = POLISH_PATIENCE,
+                 polish_draws: int | None = POLISH_DRAWS, **overrides: Any):
         self.restarts = check_restarts(restarts)
         self.switch_approach = bool(switch_approach)
         self.aims = AIMS if offset_aims else AIMS[:1]
         self.similarity_gate = None if similarity_gate is None else float(similarity_gate)
         self.max_steps, self.patience = int(max_steps), int(patience)
         self.smooth = bool(smooth)
-        if polish_s < 0 or polish_patience < 0:
-            raise ValueError("polish_s and polish_patience must be >= 0")
+        if polish_s < 0 or polish_patience < 0 or (polish_draws is not None and polish_draws < 0):
+            raise ValueError("polish_s, polish_patience and polish_draws must be >= 0")
         self.polish_s, self.polish_patience = float(polish_s), int(polish_patience)
+        self.polish_draws = None if polish_draws is None else int(polish_draws)
         params = params or FusionParams()
         self.params = dataclasses.replace(params, **overrides) if overrides else params
 
@@ -173,7 +190,7 @@ class AugmentPlanner:
                              switch_approach=self.switch_approach, aims=self.aims)
         if result.success and self.smooth:
             polish_result(result, world, deadline - SMOOTH_RESERVE_S, self.polish_s, seed=seed,
-                          patience=self.polish_patience)
+                          patience=self.polish_patience, max_draws=self.polish_draws)
         result.planning_time_s = time.monotonic() - t0
         result.timing["total"] = result.planning_time_s
         if retrieved is not None:

@@ -11,7 +11,7 @@ must be (start_joints; a cutting configuration):
    when that ends the tool path shorter (a sampler's path ends at whichever goal its tree reached first).
 3. **partial shortcuts** (`patience` > 0): two random points on the path (anywhere along its segments, not only
    at waypoints; uniform in joint-space arc length) joined straight when that shortens the tool path, until
-   `patience` tries in a row fail or the deadline passes. The points cut segments into pieces the checker
+   `patience` tries in a row fail, `max_draws` pairs have been drawn or the deadline passes. The points cut segments into pieces the checker
    samples afresh, so those pieces are checked too.
 
 A candidate is priced before it is checked: the straight-line distance between its tool positions bounds its
@@ -47,6 +47,8 @@ class ShortcutResult:
     raw_length_m: float
     tried: dict[str, int] = field(default_factory=dict)
     """Candidates priced per pass (greedy, goal, partial)."""
+    draws: int = 0
+    """Pairs of points the partial shortcuts drew (`max_draws`)."""
     accepted: dict[str, int] = field(default_factory=dict)
     """Candidates taken per pass."""
     seconds: float = 0.0
@@ -132,10 +134,12 @@ def switch_goal(p: _Path, goals: Sequence[np.ndarray], deadline: float, tried: d
 
 
 def partial_shortcuts(p: _Path, rng: np.random.Generator, patience: int, deadline: float,
-                      tried: dict[str, int], accepted: dict[str, int]) -> None:
-    """Pass 3 (module docstring), in place."""
-    fails = 0
-    while fails < patience and time.monotonic() < deadline and len(p.q) >= 2:
+                      tried: dict[str, int], accepted: dict[str, int], max_draws: int | None = None) -> int:
+    """Pass 3 (module docstring), in place -> the pairs drawn."""
+    fails = draws = 0
+    while (fails < patience and (max_draws is None or draws < max_draws) and time.monotonic() < deadline
+           and len(p.q) >= 2):
+        draws += 1
         joint = np.array([np.linalg.norm(b - a) for a, b in zip(p.q[:-1], p.q[1:])])
         cum = np.concatenate([[0.0], np.cumsum(joint)])
         s_a, s_b = np.sort(rng.uniform(0.0, cum[-1], 2))
@@ -165,19 +169,22 @@ def partial_shortcuts(p: _Path, rng: np.random.Generator, patience: int, deadlin
         p.seg = [*p.seg[:ia], head, new, tail, *p.seg[ib + 1:]]
         accepted["partial"] += 1
         fails = 0
+    return draws
 
 
 def shortcut_tool_path(world: World, joint_path: Sequence[Sequence[float]], deadline: float, *,
                        goals: Sequence[np.ndarray] = (), rng: np.random.Generator | None = None,
-                       patience: int = 0) -> ShortcutResult:
+                       patience: int = 0, max_draws: int | None = None) -> ShortcutResult:
     """Shorten a valid joint path (n, dof) for its tool path (module docstring): greedy, then goal switching among
-    `goals` (valid cutting configurations), then partial shortcuts until `patience` tries in a row fail (0: none),
-    all stopping at `deadline` (time.monotonic) with what was found."""
+    `goals` (valid cutting configurations), then partial shortcuts until `patience` tries in a row fail (0: none)
+    or `max_draws` pairs were drawn (None: no limit), all stopping at `deadline` (time.monotonic) with what was
+    found."""
     t0 = time.monotonic()
     p = _Path(world, joint_path)
     raw = p.total
     tried = {"greedy": 0, "goal": 0, "partial": 0}
     accepted = dict(tried)
+    draws = 0
     if len(p.q) >= 3:
         greedy(p, deadline, tried, accepted)
     if goals and len(p.q) >= 2:
@@ -185,13 +192,13 @@ def shortcut_tool_path(world: World, joint_path: Sequence[Sequence[float]], dead
         if accepted["goal"] and len(p.q) >= 3:
             greedy(p, deadline, tried, accepted)
     if patience > 0:
-        partial_shortcuts(p, rng if rng is not None else np.random.default_rng(0), patience, deadline, tried,
-                          accepted)
+        draws = partial_shortcuts(p, rng if rng is not None else np.random.default_rng(0), patience, deadline,
+                                  tried, accepted, max_draws)
     # Pieces shorter than the checker's step add nothing but waypoints.
     keep = [0, *(k for k in range(1, len(p.q)) if np.max(np.abs(p.q[k] - p.q[k - 1])) > 1e-9)]
     q = np.array([p.q[k] for k in keep])
     return ShortcutResult(joint_path=q, length_m=p.total, raw_length_m=raw, tried=tried, accepted=accepted,
-                          seconds=time.monotonic() - t0)
+                          seconds=time.monotonic() - t0, draws=draws)
 
 
 SMOOTH_RESERVE_S = 0.02
@@ -199,15 +206,16 @@ SMOOTH_RESERVE_S = 0.02
 
 
 def shortcut_result(result: PlanResult, world: World, deadline: float, *, goals: Sequence[np.ndarray] = (),
-                    rng: np.random.Generator | None = None, patience: int = 0) -> None:
+                    rng: np.random.Generator | None = None, patience: int = 0, max_draws: int | None = None) -> None:
     """Shortcut a successful plan's joint path in place (`shortcut_tool_path`: the greedy
     pass; with `goals` (valid cutting configurations) goal switching, with `patience` > 0 partial shortcuts) where
     that shortens its tool path; details["smoothing"] keeps the raw path's length and waypoint count,
     timing["smoothing"] the time taken."""
-    short = shortcut_tool_path(world, result.joint_path, deadline, goals=goals, rng=rng, patience=patience)
+    short = shortcut_tool_path(world, result.joint_path, deadline, goals=goals, rng=rng, patience=patience,
+                               max_draws=max_draws)
     info = {"raw_path_length_m": float(result.path_length_m), "raw_waypoints": len(result.joint_path),
             "waypoints": len(short.joint_path), "segments_tried": sum(short.tried.values()),
-            "accepted": short.accepted, "seconds": short.seconds}
+            "accepted": short.accepted, "partial_draws": short.draws, "seconds": short.seconds}
     if sum(short.accepted.values()):
         length = tool_path_length(world, short.joint_path)
         if length < float(result.path_length_m):
@@ -219,12 +227,13 @@ def shortcut_result(result: PlanResult, world: World, deadline: float, *, goals:
 
 
 def polish_result(result: PlanResult, world: World, deadline: float, polish_s: float, *, patience: int,
-                  seed: int, goals: Sequence[np.ndarray] = ()) -> None:
+                  seed: int, goals: Sequence[np.ndarray] = (), max_draws: int | None = None) -> None:
     """`shortcut_result` of a successful plan for at most `polish_s` (and not past `deadline`): the greedy pass, goal
-    switching among `goals`, partial shortcuts until `patience` tries in a row fail (drawn from a generator seeded
-    by `seed`); with `polish_s` 0 the greedy pass alone, up to `deadline`."""
+    switching among `goals`, partial shortcuts until `patience` tries in a row fail or `max_draws` pairs were drawn
+    (from a generator seeded by `seed`); with `polish_s` 0 the greedy pass alone, up to `deadline`. Where neither
+    time limit binds, the result depends on `seed` alone."""
     if polish_s > 0:
         shortcut_result(result, world, min(time.monotonic() + polish_s, deadline), goals=goals,
-                        rng=np.random.default_rng(seed), patience=patience)
+                        rng=np.random.default_rng(seed), patience=patience, max_draws=max_draws)
     else:
         shortcut_result(result, world, deadline)

@@ -88,7 +88,7 @@ the seed alone where the plan's deadline and `POLISH_S` do not bind. With patien
 38 pairs, p90 86 (84 successful plans of old test-complex, v2 `experience` and v2 `train`, 30 scenes each,
 unhurried; `runs/s19/polish2.py`, not committed); within 0.05 s they drew a median 30, p90 48. On v2 `experience`
 (`--leave-one-out`, one command, `--planners 'augment[polish_s=0.05],augment[polish_s=0.2,polish_draws=40],
-augment[polish_s=0]'`, December 24 late evening), on the 85 scenes all three solved: mean tool path 0.4006 / 0.3983 /
+augment[polish_s=0]'`, December 24 late night), on the 85 scenes all three solved: mean tool path 0.4006 / 0.3983 /
 0.4150 m, shortcutting a median 0.049 / 0.042 / 0.014 s (p90 0.052 / 0.069 / 0.022 s); success 86 / 85 / 85 %,
 median time 0.305 / 0.335 / 0.315 s."""
 

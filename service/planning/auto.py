@@ -65,7 +65,7 @@ stage less (`stage_end`)."""
 SAMPLER_RESERVE_S = 0.8
 """Seconds of the budget the sampler stage keeps where the budget allows (`stage_end`): at 2 s the share binds
 (1.2 s either way), at 1 s the choice and the agent get 0.2 s instead of 0.6 s. On v2 `experience`
-(`--leave-one-out`, one command per budget, December 24 late evening, README "`auto` at other budgets") `auto` with
+(`--leave-one-out`, one command per budget, December 24 late night, README "`auto` at other budgets") `auto` with
 the share alone solved 97-98 % at 1 s against AORRTC's 100 %: on two scenes a choice that reached nothing took its
 0.6 s and left the sampler 0.2 s."""
 
@@ -131,7 +131,7 @@ class AutoPlanner:
                  dry_run_gate: bool = True, polish: bool = True, polish_s: float = POLISH_S, augment_restarts: int = 0,
                  **sampler_options):
         """`augment_share`, `sampler_reserve_s`: where the choice and augment stages end (`stage_end`; a
-        `sampler_reserve_s` of 0 gives the share alone, as before December 24 late evening); `demonstration`: a dry run of the choice that reached the cutting pose is the plan when the agent
+        `sampler_reserve_s` of 0 gives the share alone, as before December 24 late night); `demonstration`: a dry run of the choice that reached the cutting pose is the plan when the agent
         fails; `dry_run_gate`: the augment agent runs only where that dry run reached; `polish`: the augment and
         demonstration plans are shortened as the sampler's are (greedy, goal switching among the choice's cutting
         configurations, partial shortcuts, for at most `polish_s`; else the greedy pass only); `augment_restarts`:

@@ -64,14 +64,10 @@ def _blocking_links(world, q0: np.ndarray, q1: np.ndarray) -> list[str]:
     any; [] if none does."""
     from service.sim.world import interpolate
 
-    c = world.client
     for q in interpolate(q0, q1)[1:]:
-        world.robot.set(q)
-        c.performCollisionDetection()
-        links = {cp[3] for cp in c.getContactPoints(bodyA=world.robot.body)
-                 if cp[2] in world.obstacle_bodies and cp[8] <= world.margin}
+        links = {link for link, _ in world.contacts(q)}
         if links:
-            return sorted(c.getJointInfo(world.robot.body, j)[12].decode() for j in links)
+            return sorted(world.client.getJointInfo(world.robot.body, j)[12].decode() for j in links)
     return []
 
 

@@ -330,8 +330,7 @@ def test_inner_spheres_lie_inside_the_hand_and_flag_only_poses_bullet_finds_touc
         assert len(spheres) >= 8 and spheres[:, 3].min() > 0.005
         probe = _probe(c)
         try:
-            pos, orn = c.multiplyTransforms([0, 0, 0], [0, 0, 0, 1], *proxy._tool_inv)
-            c.resetBasePositionAndOrientation(proxy.body, pos, orn)  # tool frame = world frame
+            proxy.place([0, 0, 0], [0, 0, 0, 1])  # tool frame = world frame
             for x, y, z, r in spheres:
                 c.resetBasePositionAndOrientation(probe, [x, y, z], [0, 0, 0, 1])
                 depth = min(cp[8] for link in proxy.rigid_links

@@ -98,6 +98,21 @@ def test_fast_collision_check_agrees_with_contract_check(scene):
             assert w.in_collision(q) == w.in_contact_exact(q)
 
 
+def test_contacts_name_the_links_and_bodies_that_make_a_configuration_collide(scene):
+    rng = np.random.default_rng(3)
+    touching = 0
+    with World(scene) as w:
+        for _ in range(400):
+            q = rng.uniform(w.spec.lower_array, w.spec.upper_array)
+            pairs = w.contacts(q)
+            assert bool(pairs) == w.in_collision(q)
+            touching += bool(pairs)
+            for link, body in pairs:
+                assert body in w.obstacle_bodies
+                assert w.client.getClosestPoints(w.robot.body, body, w.margin + 1e-6, linkIndexA=link)
+    assert touching >= 5  # enough touching configurations for the check to mean something
+
+
 def test_a_parked_robot_comes_back_where_it_was(scene):
     rng = np.random.default_rng(2)
     with World(scene) as w:

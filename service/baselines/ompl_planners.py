@@ -329,6 +329,11 @@ class HandProxy:
     def park(self) -> None:
         self.client.resetBasePositionAndOrientation(self.body, self.PARK, [0, 0, 0, 1])
 
+    def place(self, position, quaternion) -> None:
+        """Put the copy's tool frame at this pose (world frame)."""
+        pos, orn = self.client.multiplyTransforms(list(position), list(quaternion), *self._tool_inv)
+        self.client.resetBasePositionAndOrientation(self.body, pos, orn)
+
     def penetration(self, position, quaternion, obstacles: frozenset, margin: float) -> float:
         """How far (m, summed over contact points) the tool-rigid links come inside `margin` of the bodies
         in `obstacles` at this tool pose; 0 when they stay clear."""
@@ -338,8 +343,7 @@ class HandProxy:
         """`penetration` for several margins (each below Bullet's 0.02 m contact threshold) from one contact
         pass: a pose's wide and exact queries cost one collision detection instead of two."""
         c = self.client
-        pos, orn = c.multiplyTransforms(list(position), list(quaternion), *self._tool_inv)
-        c.resetBasePositionAndOrientation(self.body, pos, orn)
+        self.place(position, quaternion)
         c.performCollisionDetection()
         depths = [0.0] * len(margins)
         for cp in c.getContactPoints(bodyA=self.body):
@@ -407,8 +411,7 @@ def _inner_spheres(proxy: HandProxy) -> np.ndarray:
     from scipy.spatial import ConvexHull
 
     c = proxy.client
-    pos, orn = c.multiplyTransforms([0, 0, 0], [0, 0, 0, 1], *proxy._tool_inv)
-    c.resetBasePositionAndOrientation(proxy.body, pos, orn)  # the tool frame is the world frame here
+    proxy.place([0, 0, 0], [0, 0, 0, 1])  # the tool frame is the world frame here
     candidates = [np.empty((0, 4))]
     for link in sorted(proxy.rigid_links):
         inertial = c.getLinkState(proxy.body, link, computeForwardKinematics=True)[:2]

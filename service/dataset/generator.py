@@ -658,14 +658,8 @@ def _start(rng, spec) -> np.ndarray:
 def _start_clear(world, q0) -> list[int]:
     """Indices (into scene.obstacles) of the obstacles within START_CLEARANCE of the robot at q0;
     _Reject when the main branch is."""
-    c = world.client
-    world.robot.set(q0)
-    c.performCollisionDetection()
     index = {b: i - 1 for i, b in enumerate(world.obstacle_bodies)}  # the main branch is body 0 -> -1
-    bad = set()
-    for cp in c.getContactPoints(bodyA=world.robot.body):
-        if cp[2] in index and cp[8] <= START_CLEARANCE:
-            bad.add(index[cp[2]])
+    bad = {index[body] for _, body in world.contacts(q0, START_CLEARANCE)}
     if -1 in bad:
         raise _Reject(Rejection.start_collision, "main branch at the start")
     return sorted(bad)

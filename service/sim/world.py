@@ -358,6 +358,20 @@ class World:
         finally:
             self.stats.collision += time.perf_counter() - t
 
+    def contacts(self, q: np.ndarray, margin: float | None = None) -> set[tuple[int, int]]:
+        """(robot link index, obstacle body) pairs within `margin` (m; default the World's) at q: which links come
+        near what, where `in_collision` stops at the first. The same broadphase pass and contact read, so the same
+        bound on `margin` (below Bullet's 0.02 m contact breaking threshold)."""
+        margin = self.margin if margin is None else margin
+        t = time.perf_counter()
+        try:
+            self.robot.set(q)
+            self.client.performCollisionDetection()
+            return {(cp[3], cp[2]) for cp in self.client.getContactPoints(bodyA=self.robot.body)
+                    if cp[2] in self._obstacle_set and cp[8] <= margin}
+        finally:
+            self.stats.collision += time.perf_counter() - t
+
     def in_contact_exact(self, q: np.ndarray) -> bool:
         """The contract's test: getClosestPoints at distance 0 against every obstacle body."""
         t = time.perf_counter()

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parent.parent
 MODEL = ROOT / "models" / "actor.pt"
 BASE = ROOT / "models" / "experiences.json"
 SCENES = [ROOT / "data" / "scenes" / "test-complex" / f"test-complex-{i:04d}.json" for i in (0, 2)]
-PLANNERS = ("original", "augment", "ompl:rrtconnect")
+PLANNERS = ("original", "augment", "auto", "ompl:rrtconnect")
 BUDGET_S = 20.0
 """Far above what these plans take (0.1-1 s), so no planner's clock-bound decision binds."""
 
@@ -55,6 +55,8 @@ def test_api_plans_what_the_harness_measured(service, harness_plans):
                 assert served.joint_path == bench["joint_path"], f"{path.name} {name}"
                 assert served.success == rec["check"]["success"]
                 assert served.details["margin_m"] == bench["details"]["margin_m"] == rec["margin_m"]
+                if name == "auto":  # its sampler stage improves for a time, so these scenes end before it
+                    assert served.details["stage"] == bench["details"]["stage"] in ("augment", "demonstration")
                 if name == "augment":
                     assert served.experience.id == bench["experience"]["id"]
                     assert served.experience.similarity == pytest.approx(bench["experience"]["similarity"], abs=1e-6)

@@ -26,8 +26,8 @@ Within one budget:
    of the goal region. The first solution is shortened for the tool path (`service.sim.shortcut`: greedy
    shortcuts, a switch to another configuration of the goal set, partial shortcuts) for at most
    `SAMPLER_OPTIONS["shortcut_s"]` (`details.stage = "sampler"`; `details.start_path`, `details.shortcut`).
-   Plans of stages 2 and 3 get the same passes, for at most `POLISH_S`, their goal set the choice's cutting
-   configurations (`polish`; before December 21 only the greedy pass: on v2 `experience`, `--leave-one-out`, the
+   Plans of stages 2 and 3 get the same passes, ended after `POLISH_DRAWS` partial shortcuts (`POLISH_S` a safety
+   net), their goal set the choice's cutting configurations (`polish`; before December 21 only the greedy pass: on v2 `experience`, `--leave-one-out`, the
    paths of those stages 3-5 % shorter on average, the median time 0.64 -> 0.83 s with 0.3 s, README "auto").
 
 Every stage plans in the context's planning World (one margin, one goal region) and they share its retrieval
@@ -113,13 +113,27 @@ used RRT-Connect) and its tool path computed before the plan is back; with 0.1 s
 0.31 s late (a deadline fix seen on a test run, like the OMPL wrapper's own end reserve, not a tuned parameter)."""
 
 
-POLISH_S = 0.1
-"""Time limit (s) of `polish`: shortening an augment or demonstration plan with the sampler's passes (the
-sampler's own first solution keeps `SAMPLER_OPTIONS["shortcut_s"]`). On v2 `experience`, `--leave-one-out`,
+POLISH_S = 0.3
+"""Time limit (s) of `polish`, a safety net for slow machines since December 24 late night (`POLISH_DRAWS` ends it
+first: unlimited by draws, 0.3 s bound 4 of 82 and 7 of 93 polishes on this machine, below; with 60 draws none).
+Shortening an augment or demonstration plan
+with the sampler's passes (the sampler's own first solution keeps `SAMPLER_OPTIONS["shortcut_s"]`); until December
+24 late night within 0.1 s, chosen on v2 `experience`, `--leave-one-out`,
 December 21 evening, one command beside AORRTC (README "auto"), on the 61 scenes that all three variants planned
 in stage 2 or 3: 0.3 s (the sampler's limit, shipped that morning) gave a mean 0.3854 m, 0.1 s 0.3885 m (longer
 on 35, shorter on none), the greedy pass alone 0.4051 m; `auto`'s median time 0.68, 0.57 and 0.50 s, success
 97 % each. On a slow machine the 0.3 s bound nearly every polish; its last 0.2 s bought 0.8 % of path."""
+POLISH_DRAWS: int | None = 60
+"""Partial-shortcut draws after which `polish` ends (None: the patience and `POLISH_S` alone), so that where the
+deadline and `POLISH_S` do not bind a plan depends on its seed, not on the machine's speed: the 0.1 s limit bound
+60 of 82 polishes on v2 `experience` and 55 of 93 on the first 100 v2 `train` scenes. December 24 late night, one
+command per split, `runs/s20/autopolish.sh` (not committed: `--planners 'auto,auto[polish_s=0.3,polish_draws=60],
+auto[polish_s=0.3,polish_draws=100],auto[polish_s=0.3,polish_draws=150],auto[polish_s=0.3]'`, `--leave-one-out` on
+`experience`, `--limit 100` on `train`, 2 s): every variant solved 100 % of both; on the scenes every variant polished
+in stage 2 or 3 (82 / 93) the mean tool path was 0.3905 / 0.3914 m with 0.1 s, 0.3907 / 0.3916 m with 60 draws
+(polish median 0.078 / 0.065 s, p90 0.111 / 0.121 s), 0.3900 / 0.3909 m with 100, 0.3892 / 0.3898 m with 150 and
+0.3884 / 0.3890 m with the patience alone (p90 0.26 / 0.28 s); `auto`'s median time 0.314 / 0.356 s with 0.1 s,
+0.292 / 0.341 s with 60 draws."""
 
 
 class AutoPlanner:
@@ -128,13 +142,14 @@ class AutoPlanner:
     def __init__(self, augment_share: float = AUGMENT_SHARE, sampler_reserve_s: float = SAMPLER_RESERVE_S,
                  experience_goals: int = EXPERIENCE_GOALS,
                  augment_steps: int = AUGMENT_STEPS, sampler: str = SAMPLER, demonstration: bool = True,
-                 dry_run_gate: bool = True, polish: bool = True, polish_s: float = POLISH_S, augment_restarts: int = 0,
-                 **sampler_options):
+                 dry_run_gate: bool = True, polish: bool = True, polish_s: float = POLISH_S,
+                 polish_draws: int | None = POLISH_DRAWS, augment_restarts: int = 0, **sampler_options):
         """`augment_share`, `sampler_reserve_s`: where the choice and augment stages end (`stage_end`; a
         `sampler_reserve_s` of 0 gives the share alone, as before December 24 late night); `demonstration`: a dry run of the choice that reached the cutting pose is the plan when the agent
         fails; `dry_run_gate`: the augment agent runs only where that dry run reached; `polish`: the augment and
         demonstration plans are shortened as the sampler's are (greedy, goal switching among the choice's cutting
-        configurations, partial shortcuts, for at most `polish_s`; else the greedy pass only); `augment_restarts`:
+        configurations, partial shortcuts until `polish_draws` were drawn, for at most `polish_s`; else the greedy pass
+        only); `augment_restarts`:
         the augment stage's restarts (`service.agent.rollout`), none by default: where the agent fails the dry run
         is already a plan, and the stages were tuned without them (module docstring)."""
         if not AUGMENT_MIN_SHARE <= augment_share < 1.0:
@@ -144,6 +159,9 @@ class AutoPlanner:
         self.sampler_reserve_s = float(sampler_reserve_s)
         if not polish_s > 0.0:
             raise ValueError("polish_s must be positive (polish=False for the greedy pass alone)")
+        if polish_draws is not None and polish_draws < 0:
+            raise ValueError("polish_draws must be >= 0 (None: no limit but the patience and polish_s)")
+        self.polish_draws = None if polish_draws is None else int(polish_draws)
         self.augment_share = float(augment_share)
         self.demonstration, self.dry_run_gate, self.polish = bool(demonstration), bool(dry_run_gate), bool(polish)
         self.polish_s = float(polish_s)
@@ -170,7 +188,7 @@ class AutoPlanner:
         def finish(result: PlanResult, stage: str) -> PlanResult:
             result.planner = self.name
             result.planning_time_s = time.monotonic() - t0
-            result.details.update(details, stage=stage)
+            result.details.update(details, stage=stage, margin_m=world.margin)  # the demonstration stage's too
             result.timing.update(timing, total=result.planning_time_s)
             return result
 
@@ -209,7 +227,8 @@ class AutoPlanner:
         """Shortcut an augment or demonstration plan in place: with `polish` as the sampler stage shortens its
         first solution (its patience, for at most `polish_s`), else the augment agent's greedy pass."""
         polish_result(result, world, deadline - SMOOTH_RESERVE_S, self.polish_s if self.polish else 0.0,
-                      goals=choice.cutting_configurations, seed=seed, patience=self.sampler.options.shortcut_patience)
+                      goals=choice.cutting_configurations, seed=seed, patience=self.sampler.options.shortcut_patience,
+                      max_draws=self.polish_draws)
 
     def _demonstration(self, scene: Scene, choice, world, deadline: float, seed: int) -> PlanResult:
         """The choice's dry run that reached the cutting pose as a plan, shortened (`_shorten`)."""

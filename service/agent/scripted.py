@@ -449,7 +449,7 @@ def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilt
         # With nothing reachable at k the fixed approach is not dry-run (at any aim point, it is taken untried):
         # it is one of the candidates (theta 0, no tilt), and its dry run reached the cutting pose on none of the
         # 26 scenes without a reachable candidate among the first 100 of v2 `experience` and of v2 `train` (tuning
-        # splits), at a median 0.24 s of 0.71 s (README "auto", December 18 night)
+        # splits), at a median 0.24 s of 0.71 s (docs/auto-tuning.md, December 18 night)
         for cost, approach in scored[:max_dry_runs if n == 0 else AIM_DRY_RUNS] if len(scored) > 1 or n else ():
             if late():
                 break

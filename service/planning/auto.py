@@ -21,14 +21,16 @@ Within one budget:
    the deadline), from `start_joints` *and from every configuration of the executed moves*: the agent's where it
    ran, else the dry run's (`start_path`: a search rooted where the motion got stuck, often a straight motion to
    a cutting pose, keeps that part of it). The goal set starts with the choice's cutting configurations (its
-   reachable candidates': valid, with a free straight-in; up to 12 per aim point, so they may fill the 8 goals), then, as `ompl:aorrtc+experience`, cutting poses
-   drawn from the retrieved experience's pose GMMs of k's cell, IK-solved and validated, then the usual sampling
-   of the goal region. The first solution is shortened for the tool path (`service.sim.shortcut`: greedy
-   shortcuts, a switch to another configuration of the goal set, partial shortcuts) for at most
-   `SAMPLER_OPTIONS["shortcut_s"]` (`details.stage = "sampler"`; `details.start_path`, `details.shortcut`).
+   reachable candidates': valid, with a free straight-in; up to 12 per aim point, so they may fill the 8 goals),
+   then, as `ompl:aorrtc+experience`, cutting poses drawn from the retrieved experience's pose GMMs of k's cell,
+   IK-solved and validated, then the usual sampling of the goal region. The first solution is shortened for the
+   tool path (`service.sim.shortcut`: greedy shortcuts, a switch to another configuration of the goal set, partial
+   shortcuts) for at most `SAMPLER_OPTIONS["shortcut_s"]` (`details.stage = "sampler"`; `details.start_path`,
+   `details.shortcut`).
    Plans of stages 2 and 3 get the same passes, ended after `POLISH_DRAWS` partial shortcuts (`POLISH_S` a safety
-   net), their goal set the choice's cutting configurations (`polish`; before December 21 only the greedy pass: on v2 `experience`, `--leave-one-out`, the
-   paths of those stages 3-5 % shorter on average, the median time 0.64 -> 0.83 s with 0.3 s, README "auto").
+   net), their goal set the choice's cutting configurations (`polish`; before December 21 only the greedy pass: on
+   v2 `experience`, `--leave-one-out`, the paths of those stages 3-5 % shorter on average, the median time 0.64 ->
+   0.83 s with 0.3 s, docs/auto-tuning.md).
 
 Every stage plans in the context's planning World (one margin, one goal region) and they share its retrieval
 (the experience is retrieved once). The caller judges the result with the contract's checker as for every
@@ -38,12 +40,12 @@ planner. `timing` carries `choice_stage`, `augment_stage`, `demonstration_stage`
 The stage parameters were chosen on the v2 `experience` split (a tuning split: never a test set) by two-fold
 cross-validation: scenes experience-0000..0049 planned with a base of only the other half's experiences
 (`models/experiences.json` filtered by `source_scene_id`), and the other way round, so that no scene met its own
-experience; README "auto" has the variants measured. The sampler's algorithm was then decided on the old split's
+experience; docs/auto-tuning.md has the variants measured. The sampler's algorithm was then decided on the old split's
 `experience` scenes as well (`SAMPLER`), whose narrow passages the v2 ones do not match. All of that was measured
 with the 20-D actor (`models/actor-v2-20d.pt`) on a fast machine. The choice, the dry-run gate and the
 demonstration stage came with the shipped actor, which observes its scene's chosen approach, on a machine about
 three times slower, where an unhurried choice takes a median 0.8 s (1.4 s on simple scenes): measured on v2
-`experience` with `bench.planners --leave-one-out`, `auto` and AORRTC in one command each (README "auto").
+`experience` with `bench.planners --leave-one-out`, `auto` and AORRTC in one command each (docs/auto-tuning.md).
 """
 from __future__ import annotations
 
@@ -59,8 +61,8 @@ from service.sim.shortcut import SMOOTH_RESERVE_S, polish_result
 AUGMENT_SHARE = 0.6
 """Share of the budget the choice and the augment agent may use together. On a fast machine it rarely bound (the
 stage took a median 0.25 s, p90 0.6 s, in the cross-validation of the module docstring); on the slow one 0.4
-instead solved 88 against 90 of 100 tuning scenes (README "auto"). Tuned at the 2 s budget; shorter budgets give the
-stage less (`stage_end`)."""
+instead solved 88 against 90 of 100 tuning scenes (docs/auto-tuning.md). Tuned at the 2 s budget; shorter budgets
+give the stage less (`stage_end`)."""
 
 SAMPLER_RESERVE_S = 0.8
 """Seconds of the budget the sampler stage keeps where the budget allows (`stage_end`): at 2 s the share binds
@@ -90,10 +92,10 @@ seeds the sampler (`start_path`). (Measured before the choice, the gate and the 
 
 SAMPLER = "aorrtc"
 """OMPL algorithm of the sampler stage (stopped 0.6 s after its first solution, `SAMPLER_OPTIONS`). RRT-Connect
-gets there sooner, but fails more often in narrow passages: on the old split's `experience` scenes (the first 50; the shipped v2 base holds
-none of them), `auto` solved 43 with AORRTC, as many as AORRTC alone, and 41 with RRT-Connect (median time 0.86
-vs 0.79 s); on the v2 `experience` cross-validation 97 / 97 of 100, median time 1.21 vs 0.89 s. Success first:
-the plan should never do worse than the sampler alone."""
+gets there sooner, but fails more often in narrow passages: on the old split's `experience` scenes (the first 50;
+the shipped v2 base holds none of them), `auto` solved 43 with AORRTC, as many as AORRTC alone, and 41 with
+RRT-Connect (median time 0.86 vs 0.79 s); on the v2 `experience` cross-validation 97 / 97 of 100, median time 1.21
+vs 0.89 s. Success first: the plan should never do worse than the sampler alone."""
 
 SAMPLER_OPTIONS = {"simplify": False, "shortcut_s": 0.3, "shortcut_patience": 60, "goal_fraction": 0.1,
                    "end_reserve_s": 0.2, "improve_s": 0.6}
@@ -119,7 +121,7 @@ first: unlimited by draws, 0.3 s bound 4 of 82 and 7 of 93 polishes on this mach
 Shortening an augment or demonstration plan
 with the sampler's passes (the sampler's own first solution keeps `SAMPLER_OPTIONS["shortcut_s"]`); until December
 24 late night within 0.1 s, chosen on v2 `experience`, `--leave-one-out`,
-December 21 evening, one command beside AORRTC (README "auto"), on the 61 scenes that all three variants planned
+December 21 evening, one command beside AORRTC (docs/auto-tuning.md), on the 61 scenes that all three variants planned
 in stage 2 or 3: 0.3 s (the sampler's limit, shipped that morning) gave a mean 0.3854 m, 0.1 s 0.3885 m (longer
 on 35, shorter on none), the greedy pass alone 0.4051 m; `auto`'s median time 0.68, 0.57 and 0.50 s, success
 97 % each. On a slow machine the 0.3 s bound nearly every polish; its last 0.2 s bought 0.8 % of path."""
@@ -145,13 +147,13 @@ class AutoPlanner:
                  dry_run_gate: bool = True, polish: bool = True, polish_s: float = POLISH_S,
                  polish_draws: int | None = POLISH_DRAWS, augment_restarts: int = 0, **sampler_options):
         """`augment_share`, `sampler_reserve_s`: where the choice and augment stages end (`stage_end`; a
-        `sampler_reserve_s` of 0 gives the share alone, as before December 24 late night); `demonstration`: a dry run of the choice that reached the cutting pose is the plan when the agent
-        fails; `dry_run_gate`: the augment agent runs only where that dry run reached; `polish`: the augment and
-        demonstration plans are shortened as the sampler's are (greedy, goal switching among the choice's cutting
-        configurations, partial shortcuts until `polish_draws` were drawn, for at most `polish_s`; else the greedy pass
-        only); `augment_restarts`:
-        the augment stage's restarts (`service.agent.rollout`), none by default: where the agent fails the dry run
-        is already a plan, and the stages were tuned without them (module docstring)."""
+        `sampler_reserve_s` of 0 gives the share alone, as before December 24 late night); `demonstration`: a dry
+        run of the choice that reached the cutting pose is the plan when the agent fails; `dry_run_gate`: the
+        augment agent runs only where that dry run reached; `polish`: the augment and demonstration plans are
+        shortened as the sampler's are (greedy, goal switching among the choice's cutting configurations, partial
+        shortcuts until `polish_draws` were drawn, for at most `polish_s`; else the greedy pass only);
+        `augment_restarts`: the augment stage's restarts (`service.agent.rollout`), none by default: where the agent
+        fails the dry run is already a plan, and the stages were tuned without them (module docstring)."""
         if not AUGMENT_MIN_SHARE <= augment_share < 1.0:
             raise ValueError(f"augment_share must lie in [{AUGMENT_MIN_SHARE}, 1)")
         if not sampler_reserve_s >= 0.0:

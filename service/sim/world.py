@@ -346,31 +346,29 @@ class World:
         agreed with it on every one of 500 random configurations (see tests); `margin` must stay
         below Bullet's contact breaking threshold (0.02 m).
         """
-        margin = self.margin if margin is None else margin
         t = time.perf_counter()
         try:
-            self.robot.set(q)
-            self.client.performCollisionDetection()
-            for cp in self.client.getContactPoints(bodyA=self.robot.body):
-                if cp[2] in self._obstacle_set and cp[8] <= margin:
-                    return True
-            return False
+            return any(self._near_contacts(q, margin))
         finally:
             self.stats.collision += time.perf_counter() - t
 
     def contacts(self, q: np.ndarray, margin: float | None = None) -> set[tuple[int, int]]:
         """(robot link index, obstacle body) pairs within `margin` (m; default the World's) at q: which links come
-        near what, where `in_collision` stops at the first. The same broadphase pass and contact read, so the same
-        bound on `margin` (below Bullet's 0.02 m contact breaking threshold)."""
-        margin = self.margin if margin is None else margin
+        near what, where `in_collision` stops at the first (the same pass, the same bound on `margin`)."""
         t = time.perf_counter()
         try:
-            self.robot.set(q)
-            self.client.performCollisionDetection()
-            return {(cp[3], cp[2]) for cp in self.client.getContactPoints(bodyA=self.robot.body)
-                    if cp[2] in self._obstacle_set and cp[8] <= margin}
+            return {(cp[3], cp[2]) for cp in self._near_contacts(q, margin)}
         finally:
             self.stats.collision += time.perf_counter() - t
+
+    def _near_contacts(self, q: np.ndarray, margin: float | None):
+        """One broadphase pass at q, then its robot-obstacle contact points within `margin`, read lazily so that
+        `in_collision` stops at the first."""
+        margin = self.margin if margin is None else margin
+        self.robot.set(q)
+        self.client.performCollisionDetection()
+        return (cp for cp in self.client.getContactPoints(bodyA=self.robot.body)
+                if cp[2] in self._obstacle_set and cp[8] <= margin)
 
     def in_contact_exact(self, q: np.ndarray) -> bool:
         """The contract's test: getClosestPoints at distance 0 against every obstacle body."""

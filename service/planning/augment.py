@@ -30,9 +30,9 @@ waypoints returned; `details.smoothing` keeps the raw rollout's length and waypo
 split it took the median tool path of successes from 0.390 m to 0.301 m (1.38x to 1.09x the straight line; old
 split, v1 pair). It is the greedy pass of `service.sim.shortcut`, then its partial shortcuts until
 `POLISH_PATIENCE` tries in a row fail or `POLISH_DRAWS` were drawn, both within `POLISH_S` (`polish_s`; 0: the greedy
-pass alone, in the budget left). On December 18 the partial shortcuts were left out: they took the median time of v2 `experience` plans from
-0.366 to 0.399 s against the 0.3 s the augment agent is asked to plan in; since the approach choice costs about half
-as much (December 24 evening, `bench/choice.py`), they fit (`POLISH_S`).
+pass alone, in the budget left). On December 18 the partial shortcuts were left out: they took the median time of
+v2 `experience` plans from 0.366 to 0.399 s against the 0.3 s the augment agent is asked to plan in; since the
+approach choice costs about half as much (December 24 evening, `bench/choice.py`), they fit (`POLISH_S`).
 
 Determinism: all randomness (actor samples, GMM draws) comes from the rollout's generator seeded by `seed`, so
 a plan is reproduced exactly when the budget is not binding (a step's rejection loop also stops at

@@ -118,13 +118,12 @@ used RRT-Connect) and its tool path computed before the plan is back; with 0.1 s
 POLISH_S = 0.3
 """Time limit (s) of `polish`, a safety net for slow machines since December 24 late night (`POLISH_DRAWS` ends it
 first: unlimited by draws, 0.3 s bound 4 of 82 and 7 of 93 polishes on this machine, below; with 60 draws none).
-Shortening an augment or demonstration plan
-with the sampler's passes (the sampler's own first solution keeps `SAMPLER_OPTIONS["shortcut_s"]`); until December
-24 late night within 0.1 s, chosen on v2 `experience`, `--leave-one-out`,
-December 21 evening, one command beside AORRTC (docs/auto-tuning.md), on the 61 scenes that all three variants planned
-in stage 2 or 3: 0.3 s (the sampler's limit, shipped that morning) gave a mean 0.3854 m, 0.1 s 0.3885 m (longer
-on 35, shorter on none), the greedy pass alone 0.4051 m; `auto`'s median time 0.68, 0.57 and 0.50 s, success
-97 % each. On a slow machine the 0.3 s bound nearly every polish; its last 0.2 s bought 0.8 % of path."""
+Shortening an augment or demonstration plan with the sampler's passes (the sampler's own first solution keeps
+`SAMPLER_OPTIONS["shortcut_s"]`); until December 24 late night within 0.1 s, chosen on v2 `experience`,
+`--leave-one-out`, December 21 evening, one command beside AORRTC (docs/auto-tuning.md), on the 61 scenes that all
+three variants planned in stage 2 or 3: 0.3 s (the sampler's limit, shipped that morning) gave a mean 0.3854 m,
+0.1 s 0.3885 m (longer on 35, shorter on none), the greedy pass alone 0.4051 m; `auto`'s median time 0.68, 0.57 and
+0.50 s, success 97 % each. On a slow machine the 0.3 s bound nearly every polish; its last 0.2 s bought 0.8 % of path."""
 POLISH_DRAWS: int | None = 60
 """Partial-shortcut draws after which `polish` ends (None: the patience and `POLISH_S` alone), so that where the
 deadline and `POLISH_S` do not bind a plan depends on its seed, not on the machine's speed: the 0.1 s limit bound

@@ -11,8 +11,8 @@ must be (start_joints; a cutting configuration):
    when that ends the tool path shorter (a sampler's path ends at whichever goal its tree reached first).
 3. **partial shortcuts** (`patience` > 0): two random points on the path (anywhere along its segments, not only
    at waypoints; uniform in joint-space arc length) joined straight when that shortens the tool path, until
-   `patience` tries in a row fail, `max_draws` pairs have been drawn or the deadline passes. The points cut segments into pieces the checker
-   samples afresh, so those pieces are checked too.
+   `patience` tries in a row fail, `max_draws` pairs have been drawn or the deadline passes. The points cut
+   segments into pieces the checker samples afresh, so those pieces are checked too.
 
 A candidate is priced before it is checked: the straight-line distance between its tool positions bounds its
 tool length from below, then its tool length is measured, and only a candidate that would shorten the path is

@@ -4,6 +4,9 @@
   [--count N]`: write the paper's split (300 train / 100 experience / 100 test-simple / 100 test-complex) and its
   manifest, with progress lines and a rejections report (`--limit`: the first N scenes of each split; `--count`:
   N scenes per split instead of the paper's, the first ones unchanged).
+- `pickbrain scenes crops [--seed 5] [--count 40] [--out data/scenes-crops] [--workers 1]`: write the other-crops
+  probe set (`service.dataset.crops`: kiwi pergola, table-top strawberry, apple spindle, sweet pepper, fruit beside
+  the robot; `count` simple and `count` complex scenes) and its manifest.
 - `pickbrain scenes features SCENE [--no-grid]`: the scene's features (p_obs, M_grid, d_ave, Hu
   moments, branch directions, complexity rule) as JSON.
 - `pickbrain scenes stats [--dir data/scenes-v2]`: markdown tables of per-split feature statistics, the
@@ -53,6 +56,25 @@ def _generate(args) -> int:
         print(f"  {name:13s} {st['regime']:8s} {st['count']:4d} scenes  {st['rejected']:4d} rejected "
               f"(max {st['max_rejected_per_scene']} for one scene; {kinds})  mean {st['mean_obstacles']} obstacles")
     print(f"  total {manifest['rejected']} rejected")
+    return 0
+
+
+def _crops(args) -> int:
+    from service.dataset.crops import generate_crops
+
+    if args.count < 1:
+        print(f"pickbrain scenes: --count must be >= 1, got {args.count}", file=sys.stderr)
+        return 2
+    t0 = time.monotonic()
+
+    def progress(line: str) -> None:
+        print(f"{time.monotonic() - t0:7.1f}s {line}", flush=True)
+
+    manifest = generate_crops(args.seed, args.out, args.count, workers=args.workers, progress=progress)
+    print(f"wrote {2 * args.count} scenes to {args.out} in {time.monotonic() - t0:.1f} s (seed {args.seed})")
+    for regime, st in manifest["regimes"].items():
+        kinds = ", ".join(f"{k} {n}" for k, n in sorted(st["rejections"].items())) or "none"
+        print(f"  {regime:8s} {st['count']:4d} scenes, rejections: {kinds}")
     return 0
 
 
@@ -300,6 +322,13 @@ def register(sub) -> None:
     g.add_argument("--limit", type=int, help="only the first N scenes of each split")
     g.add_argument("--count", type=int, help="N scenes per split instead of the paper's (the first ones unchanged)")
     g.set_defaults(func=_generate)
+
+    c = ss.add_parser("crops", help="write the other-crops probe set (service.dataset.crops)")
+    c.add_argument("--seed", type=int, default=5)
+    c.add_argument("--out", default="data/scenes-crops")
+    c.add_argument("--count", type=int, default=40, help="scenes per regime (layout i mod 5)")
+    c.add_argument("--workers", type=int, default=1)
+    c.set_defaults(func=_crops)
 
     f = ss.add_parser("features", help="print a scene's features as JSON")
     f.add_argument("scene")

@@ -134,6 +134,8 @@ class Rejection(str, enum.Enum):
     no_cutting_configuration = "no_cutting_configuration"
     no_path = "no_path"
     verification = "verification"
+    structure = "structure"
+    """A layout's defining obstacle (`service.dataset.crops`: a gutter, a trunk) would have to be dropped."""
 
 
 SPLITS: dict[str, tuple[Regime, int]] = {
@@ -199,7 +201,7 @@ class GeneratedScene:
         return scene_to_json(self.data if self.data is not None else self.scene)
 
 
-class _Reject(Exception):
+class Rejected(Exception):
     def __init__(self, kind: Rejection, message: str = ""):
         super().__init__(message or kind.value)
         self.kind = kind
@@ -207,7 +209,7 @@ class _Reject(Exception):
 
 # -- small geometry -----------------------------------------------------------------------------------
 
-def _unit(v) -> np.ndarray:
+def unit(v) -> np.ndarray:
     v = np.asarray(v, float)
     return v / np.linalg.norm(v)
 
@@ -218,19 +220,19 @@ def _direction(elevation: float, azimuth: float) -> np.ndarray:
                      math.sin(elevation)])
 
 
-def _orthonormal(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def orthonormal(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors completing unit v to a right-handed basis. (3,) -> (3,), (3,)"""
     helper = np.array([1.0, 0.0, 0.0]) if abs(v[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = _unit(np.cross(v, helper))
+    e1 = unit(np.cross(v, helper))
     return e1, np.cross(v, e1)
 
 
-def _random_unit(rng) -> np.ndarray:
-    return _unit(rng.normal(size=3))
+def random_unit(rng) -> np.ndarray:
+    return unit(rng.normal(size=3))
 
 
 def _random_rotation(rng) -> np.ndarray:
-    return quat_to_matrix(_unit(rng.normal(size=4)))
+    return quat_to_matrix(unit(rng.normal(size=4)))
 
 
 def _fibonacci_sphere(n: int) -> np.ndarray:
@@ -251,7 +253,7 @@ def _point_distance(prim: dict, p: np.ndarray) -> float:
         e = b - a
         t = float(np.clip(np.dot(p - a, e) / np.dot(e, e), 0, 1))
         return float(np.linalg.norm(p - (a + t * e)) - prim["radius"])
-    rot = quat_to_matrix(_unit(prim["quaternion"]))
+    rot = quat_to_matrix(unit(prim["quaternion"]))
     q = np.abs((p - np.asarray(prim["center"])) @ rot) - np.asarray(prim["half_extents"])
     return float(np.linalg.norm(np.maximum(q, 0)) + min(float(q.max()), 0.0))
 
@@ -261,13 +263,13 @@ def closest_point(prim: dict, p: np.ndarray) -> np.ndarray:
     p = np.asarray(p, float)
     if prim["kind"] == "sphere":
         c = np.asarray(prim["center"])
-        return c + prim["radius"] * _unit(p - c)
+        return c + prim["radius"] * unit(p - c)
     if prim["kind"] == "capsule":
         a, b = np.asarray(prim["a"]), np.asarray(prim["b"])
         e = b - a
         axis = a + float(np.clip(np.dot(p - a, e) / np.dot(e, e), 0, 1)) * e
-        return axis + prim["radius"] * _unit(p - axis)
-    rot = quat_to_matrix(_unit(prim["quaternion"]))
+        return axis + prim["radius"] * unit(p - axis)
+    rot = quat_to_matrix(unit(prim["quaternion"]))
     c, he = np.asarray(prim["center"]), np.asarray(prim["half_extents"])
     return c + rot @ np.clip((p - c) @ rot, -he, he)
 
@@ -282,20 +284,20 @@ def _segment_distance(prim: dict, a: np.ndarray, b: np.ndarray, radius: float) -
     return min(_point_distance(prim, a + t * (b - a)) for t in np.linspace(0, 1, n)) - radius
 
 
-def _capsule(a, b, r: float) -> dict:
+def capsule(a, b, r: float) -> dict:
     return {"kind": "capsule", "a": np.asarray(a, float).tolist(), "b": np.asarray(b, float).tolist(),
             "radius": float(r)}
 
 
-def _sphere(c, r: float) -> dict:
+def sphere(c, r: float) -> dict:
     return {"kind": "sphere", "center": np.asarray(c, float).tolist(), "radius": float(r)}
 
 
 def _leaf(rng, centre, size: str, long_axis=None) -> dict:
     """A thin box, its long side along `long_axis` (3,) or at random, its normal at random about it."""
     (lo_l, hi_l), (lo_w, hi_w) = LEAF_HALF[size]
-    u = _random_unit(rng) if long_axis is None else _unit(long_axis)
-    e1, e2 = _orthonormal(u)
+    u = random_unit(rng) if long_axis is None else unit(long_axis)
+    e1, e2 = orthonormal(u)
     ang = rng.uniform(0, 2 * math.pi)
     w = math.cos(ang) * e1 + math.sin(ang) * e2
     rot = np.stack([u, w, np.cross(u, w)], axis=1)
@@ -309,12 +311,12 @@ def _hanging_fruit(rng, point, radius_range, stalk=(0.02, 0.045)) -> list[dict]:
     d = _direction(-math.pi / 2 + rng.uniform(0, math.radians(40)), rng.uniform(0, 2 * math.pi))
     end = np.asarray(point) + rng.uniform(*stalk) * d
     r = rng.uniform(*radius_range)
-    return [_capsule(point, end, 0.002), _sphere(end + r * d, r)]
+    return [capsule(point, end, 0.002), sphere(end + r * d, r)]
 
 
 def _leaf_cluster(rng, point, count=(3, 7), spread=0.05) -> list[dict]:
     n = int(rng.integers(count[0], count[1] + 1))
-    return [_leaf(rng, np.asarray(point) + rng.uniform(0.01, spread) * _random_unit(rng), "leaf")
+    return [_leaf(rng, np.asarray(point) + rng.uniform(0.01, spread) * random_unit(rng), "leaf")
             for _ in range(n)]
 
 
@@ -337,12 +339,12 @@ class Task:
 
     @property
     def v_b1(self) -> np.ndarray:
-        return _unit(self.b - self.a)
+        return unit(self.b - self.a)
 
     @property
     def to_robot(self) -> np.ndarray:
         """(3,) horizontal unit vector from k toward the robot base."""
-        return _unit([-self.k[0], -self.k[1], 0.0])
+        return unit([-self.k[0], -self.k[1], 0.0])
 
     def fields(self, main: dict) -> dict:
         return {"fruit": {"center": (self.b + self.fruit_radius * self.v_b1).tolist(),
@@ -371,9 +373,9 @@ def _sample_task(rng, layout: Layout) -> Task:
 def _branch_through(point, v_b1, d, r: float, below: float, above: float) -> dict:
     """b2 along unit d (3,) with `point` (3,) on its surface where the peduncle (direction v_b1) leaves it."""
     w = v_b1 - np.dot(v_b1, d) * d
-    w = _unit(w) if np.linalg.norm(w) > 1e-6 else _orthonormal(d)[0]
+    w = unit(w) if np.linalg.norm(w) > 1e-6 else orthonormal(d)[0]
     c = np.asarray(point) - r * w
-    return _capsule(c - below * d, c + above * d, r)
+    return capsule(c - below * d, c + above * d, r)
 
 
 def _main_clear(main: dict, k: np.ndarray) -> bool:
@@ -401,7 +403,7 @@ def _rot_z(v, angle: float) -> np.ndarray:
 def _truss(rng, start, direction, length: float, fruits: tuple[int, int]) -> list[dict]:
     """A rachis capsule from `start` along unit `direction` with fruits on pedicels along it."""
     end = np.asarray(start) + length * direction
-    out = [_capsule(start, end, rng.uniform(0.003, 0.005))]
+    out = [capsule(start, end, rng.uniform(0.003, 0.005))]
     for _ in range(int(rng.integers(fruits[0], fruits[1] + 1))):
         out += _hanging_fruit(rng, _on_segment(rng, start, end, 0.15, 1.0), FRUIT_RADIUS[Layout.tomato])
     return out
@@ -411,12 +413,12 @@ def _compound_leaf(rng, base) -> list[dict]:
     """A petiole from `base` and 3-5 large leaflets along it, alternating sides."""
     d = _direction(rng.uniform(-math.radians(30), math.radians(20)), rng.uniform(0, 2 * math.pi))
     end = np.asarray(base) + rng.uniform(0.2, 0.4) * d
-    out = [_capsule(base, end, rng.uniform(0.003, 0.005))]
-    side = _unit(np.cross(d, [0.0, 0.0, 1.0]))
+    out = [capsule(base, end, rng.uniform(0.003, 0.005))]
+    side = unit(np.cross(d, [0.0, 0.0, 1.0]))
     for j in range(int(rng.integers(3, 6))):
         p = _on_segment(rng, base, end, 0.25, 1.0)
         sign = 1.0 if j % 2 == 0 else -1.0
-        axis = _unit(sign * side + rng.normal(0, 0.3, 3))
+        axis = unit(sign * side + rng.normal(0, 0.3, 3))
         leaf = _leaf(rng, p, "leaflet", long_axis=axis)
         leaf["center"] = (p + axis * (leaf["half_extents"][0] + 0.005)).tolist()
         out.append(leaf)
@@ -429,14 +431,14 @@ def _tomato(rng, task: Task) -> LayoutDraw:
         d_r = _direction(rng.uniform(-math.radians(35), math.radians(5)),
                          math.atan2(task.to_robot[1], task.to_robot[0]) + rng.uniform(-1.75, 1.75))
         r_r = rng.uniform(0.003, 0.005)
-        axis_a = task.a - r_r * _unit(task.v_b1 - np.dot(task.v_b1, d_r) * d_r)
+        axis_a = task.a - r_r * unit(task.v_b1 - np.dot(task.v_b1, d_r) * d_r)
         s = axis_a - rng.uniform(0.05, 0.14) * d_r
         tilt = _direction(math.pi / 2 - rng.uniform(0, math.radians(12)), rng.uniform(0, 2 * math.pi))
-        stem = _capsule(s - rng.uniform(0.3, 0.45) * tilt, s + rng.uniform(0.2, 0.35) * tilt, r_stem)
+        stem = capsule(s - rng.uniform(0.3, 0.45) * tilt, s + rng.uniform(0.2, 0.35) * tilt, r_stem)
         if _main_clear(stem, task.k):
             break
     rachis_end = axis_a + rng.uniform(0.02, 0.08) * d_r
-    rachis = _capsule(s, rachis_end, r_r)
+    rachis = capsule(s, rachis_end, r_r)
     obstacles: list[dict] = []
     for _ in range(int(rng.integers(3, 8))):
         obstacles += _hanging_fruit(rng, _on_segment(rng, s, rachis_end, 0.2, 1.0), FRUIT_RADIUS[Layout.tomato])
@@ -450,7 +452,7 @@ def _tomato(rng, task: Task) -> LayoutDraw:
     for sign in (-1.0, 1.0):
         c = s + sign * rng.uniform(0.25, 0.45) * row
         up = _direction(math.pi / 2 - rng.uniform(0, math.radians(12)), rng.uniform(0, 2 * math.pi))
-        obstacles.append(_capsule(c - 0.4 * up, c + 0.3 * up, rng.uniform(*MAIN_RADIUS[Layout.tomato])))
+        obstacles.append(capsule(c - 0.4 * up, c + 0.3 * up, rng.uniform(*MAIN_RADIUS[Layout.tomato])))
         for _ in range(int(rng.integers(1, 3))):
             obstacles += _compound_leaf(rng, c + rng.uniform(-0.25, 0.25) * up)
     return LayoutDraw(main=stem, obstacles=obstacles, parent=[rachis])
@@ -458,7 +460,7 @@ def _tomato(rng, task: Task) -> LayoutDraw:
 
 def _trellis(rng, task: Task) -> LayoutDraw:
     normal = _rot_z(task.to_robot, rng.uniform(-math.radians(25), math.radians(25)))
-    along = _unit(np.cross([0.0, 0.0, 1.0], normal))
+    along = unit(np.cross([0.0, 0.0, 1.0], normal))
     r_main = rng.uniform(*MAIN_RADIUS[Layout.trellis])
     while True:
         slope = rng.uniform(-math.radians(40), math.radians(40))
@@ -476,19 +478,19 @@ def _trellis(rng, task: Task) -> LayoutDraw:
         mid = c + rng.choice([-1.0, 1.0]) * rng.uniform(0.18, 0.35) * up_in_plane + rng.uniform(-0.1, 0.1) * along
         half = rng.uniform(0.3, 0.45)
         branches.append((mid - half * dl, mid + half * dl))
-        obstacles.append(_capsule(*branches[-1], rng.uniform(0.008, 0.02)))
+        obstacles.append(capsule(*branches[-1], rng.uniform(0.008, 0.02)))
     z0, spacing = rng.uniform(-0.25, 0.25), rng.uniform(0.3, 0.45)
     behind = -rng.uniform(0.0, 0.03) * normal
     for j in range(int(rng.integers(2, 4))):
         p = c + behind + (z0 + (j - 1) * spacing) * up_in_plane
-        obstacles.append(_capsule(p - 0.45 * along, p + 0.45 * along, rng.uniform(0.0015, 0.002)))
+        obstacles.append(capsule(p - 0.45 * along, p + 0.45 * along, rng.uniform(0.0015, 0.002)))
     for _ in range(int(rng.integers(4, 8))):
         a, b = branches[int(rng.integers(len(branches)))]
         obstacles += _leaf_cluster(rng, _on_segment(rng, a, b, 0.2, 0.8))
     for _ in range(int(rng.integers(2, 5))):
         a, b = branches[int(rng.integers(len(branches)))]
         p = _on_segment(rng, a, b, 0.2, 0.8)
-        obstacles.append(_capsule(p, p + rng.uniform(0.05, 0.12) * _random_unit(rng), rng.uniform(0.003, 0.006)))
+        obstacles.append(capsule(p, p + rng.uniform(0.05, 0.12) * random_unit(rng), rng.uniform(0.003, 0.006)))
     for _ in range(int(rng.integers(2, 6))):
         a, b = branches[int(rng.integers(len(branches)))]
         obstacles += _hanging_fruit(rng, _on_segment(rng, a, b, 0.2, 0.8), FRUIT_RADIUS[Layout.trellis])
@@ -505,17 +507,17 @@ def _canopy(rng, task: Task) -> LayoutDraw:
     branches = [(np.asarray(main["a"]), np.asarray(main["b"]))]
     obstacles: list[dict] = []
     for _ in range(int(rng.integers(3, 7))):
-        p = task.k + rng.uniform(0.1, 0.3) * _random_unit(rng)
-        dl, half = _random_unit(rng), rng.uniform(0.12, 0.25)
+        p = task.k + rng.uniform(0.1, 0.3) * random_unit(rng)
+        dl, half = random_unit(rng), rng.uniform(0.12, 0.25)
         branches.append((p - half * dl, p + half * dl))
-        obstacles.append(_capsule(*branches[-1], rng.uniform(0.006, 0.02)))
+        obstacles.append(capsule(*branches[-1], rng.uniform(0.006, 0.02)))
     twig_ends = []
     for _ in range(int(rng.integers(3, 7))):
         a, b = branches[int(rng.integers(len(branches)))]
         p = _on_segment(rng, a, b, 0.1, 0.9)
-        end = p + rng.uniform(0.05, 0.15) * _random_unit(rng)
+        end = p + rng.uniform(0.05, 0.15) * random_unit(rng)
         twig_ends.append(end)
-        obstacles.append(_capsule(p, end, rng.uniform(0.003, 0.006)))
+        obstacles.append(capsule(p, end, rng.uniform(0.003, 0.006)))
     for j in range(int(rng.integers(4, 9))):
         if j < len(twig_ends):
             point = twig_ends[j]
@@ -534,7 +536,7 @@ LAYOUT_BUILDERS: dict[Layout, Callable] = {Layout.tomato: _tomato, Layout.trelli
 
 # -- clutter and regimes ------------------------------------------------------------------------------
 
-def _protected_ok(ob: dict, task: Task, parent: bool = False) -> bool:
+def protected_ok(ob: dict, task: Task, parent: bool = False) -> bool:
     """Does the obstacle keep PROTECT_CLEARANCE from the fruit (and, unless a parent, the peduncle)?"""
     fruit = task.b + task.fruit_radius * task.v_b1
     if _point_distance(ob, fruit) - task.fruit_radius < PROTECT_CLEARANCE:
@@ -546,14 +548,14 @@ def _local_obstacle(rng, kind: str, k: np.ndarray, u: np.ndarray, dist: float) -
     """An obstacle whose surface point nearest to k is about `dist` (m) from k along unit u (3,)."""
     if kind == "sphere":
         r = rng.uniform(0.01, 0.03)
-        return _sphere(k + u * (dist + r), r)
+        return sphere(k + u * (dist + r), r)
     if kind == "capsule":
         r = rng.uniform(0.003, 0.008)
         p = k + u * (dist + r)
-        w = _unit(np.cross(u, _random_unit(rng)))
+        w = unit(np.cross(u, random_unit(rng)))
         length = rng.uniform(0.03, 0.08)
         s = rng.uniform(-0.4, 0.4) * length
-        return _capsule(p - (length / 2 + s) * w, p + (length / 2 - s) * w, r)
+        return capsule(p - (length / 2 + s) * w, p + (length / 2 - s) * w, r)
     box = _leaf(rng, k, "small")
     centre = k + u * (dist + box["half_extents"][0])
     box["center"] = centre.tolist()
@@ -573,9 +575,9 @@ def _local_clutter(rng, task: Task, layout: Layout) -> list[dict]:
     out = []
     for u0 in dirs:
         for _ in range(8):
-            u = _unit(u0 + rng.normal(0.0, 0.15, 3))
+            u = unit(u0 + rng.normal(0.0, 0.15, 3))
             ob = _local_obstacle(rng, _pick(rng, LOCAL_MIX[layout]), task.k, u, rng.uniform(*LOCAL_DISTANCE))
-            if _protected_ok(ob, task):
+            if protected_ok(ob, task):
                 out.append(ob)
                 break
     return out
@@ -586,7 +588,7 @@ def sector_coverage(obstacles: list[dict], k: np.ndarray, v_b1: np.ndarray, radi
     """In how many of `sectors` equal sectors of the approach circle around v_b1 (the plane through k
     orthogonal to it) some obstacle has its point nearest to k within `radius` of k. obstacles: contract
     dicts; k, v_b1: (3,)."""
-    e1, e2 = _orthonormal(_unit(v_b1))
+    e1, e2 = orthonormal(unit(v_b1))
     hit = set()
     for ob in obstacles:
         p = closest_point(ob, k) - k
@@ -601,32 +603,32 @@ def sector_coverage(obstacles: list[dict], k: np.ndarray, v_b1: np.ndarray, radi
 
 
 def _regime_obstacles(rng, regime: Regime, layout: Layout, task: Task, draw: LayoutDraw) -> list[dict]:
-    parent = [ob for ob in draw.parent if _protected_ok(ob, task, parent=True)]
-    rest = [ob for ob in draw.obstacles if _protected_ok(ob, task)]
+    parent = [ob for ob in draw.parent if protected_ok(ob, task, parent=True)]
+    rest = [ob for ob in draw.obstacles if protected_ok(ob, task)]
     if regime is Regime.simple:
         rest = [ob for ob in rest if _point_distance(ob, task.k) >= SIMPLE_CLEAR]
     else:
         rest += _local_clutter(rng, task, layout)
     kept = parent + [ob for ob in rest if _point_distance(ob, task.k) <= FAR_CUTOFF]
     if regime is Regime.complex and sector_coverage(kept, task.k, task.v_b1) < SECTORS:
-        raise _Reject(Rejection.sparse_clutter)
+        raise Rejected(Rejection.sparse_clutter)
     return kept
 
 
 def approach_angles_deg(k, z_tool) -> tuple[float, float]:
     """Angle (deg) between the direction the tool comes from (-z_tool) and the horizontal direction from
     k to the robot base, in 3-D and seen from above (horizontal projections). (3,), (3,) -> (3-D, azimuth)"""
-    h = _unit([-k[0], -k[1], 0.0])
+    h = unit([-k[0], -k[1], 0.0])
     back = -np.asarray(z_tool, float)
     flat = np.array([back[0], back[1], 0.0])
-    az = math.degrees(math.acos(float(np.clip(np.dot(_unit(flat), h), -1, 1)))) if np.linalg.norm(flat) > 1e-9 \
+    az = math.degrees(math.acos(float(np.clip(np.dot(unit(flat), h), -1, 1)))) if np.linalg.norm(flat) > 1e-9 \
         else 90.0
     return math.degrees(math.acos(float(np.clip(np.dot(back, h), -1, 1)))), az
 
 
 # -- scene dicts ----------------------------------------------------------------------------------
 
-def _scene_dict(scene_id: str, robot: str, q0, task: Task, main: dict, obstacles: list[dict],
+def scene_dict(scene_id: str, robot: str, q0, task: Task, main: dict, obstacles: list[dict],
                 extra: dict | None = None) -> dict:
     d = {"format": SCENE_FORMAT, "id": scene_id, "robot": robot, "start_joints": list(map(float, q0)),
          **task.fields(main), "obstacles": obstacles}
@@ -635,18 +637,18 @@ def _scene_dict(scene_id: str, robot: str, q0, task: Task, main: dict, obstacles
     return d
 
 
-def _round(obj):
+def round_floats(obj):
     if isinstance(obj, float):
         r = round(obj, DECIMALS)
         return 0.0 if r == 0 else r
     if isinstance(obj, dict):
-        return {k: _round(v) for k, v in obj.items()}
+        return {k: round_floats(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_round(v) for v in obj]
+        return [round_floats(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return _round(obj.tolist())
+        return round_floats(obj.tolist())
     if isinstance(obj, np.floating):
-        return _round(float(obj))
+        return round_floats(float(obj))
     return obj
 
 
@@ -655,13 +657,13 @@ def _start(rng, spec) -> np.ndarray:
     return np.clip(q, spec.lower_array + 0.01, spec.upper_array - 0.01)
 
 
-def _start_clear(world, q0) -> list[int]:
+def start_clear(world, q0) -> list[int]:
     """Indices (into scene.obstacles) of the obstacles within START_CLEARANCE of the robot at q0;
-    _Reject when the main branch is."""
+    Rejected when the main branch is."""
     index = {b: i - 1 for i, b in enumerate(world.obstacle_bodies)}  # the main branch is body 0 -> -1
     bad = {index[body] for _, body in world.contacts(q0, START_CLEARANCE)}
     if -1 in bad:
-        raise _Reject(Rejection.start_collision, "main branch at the start")
+        raise Rejected(Rejection.start_collision, "main branch at the start")
     return sorted(bad)
 
 
@@ -814,18 +816,18 @@ def _rrt_connect(world, start: np.ndarray, goals: list[np.ndarray], ompl_seed: i
 
 
 def solve(world, rng) -> tuple[np.ndarray, dict]:
-    """A witness path (n, 7) from the start to a cutting configuration and how it was found; _Reject."""
+    """A witness path (n, 7) from the start to a cutting configuration and how it was found; Rejected."""
     start = np.asarray(world.scene.start_joints, float)
     goals = cutting_goals(world, rng)
     if not goals:
-        raise _Reject(Rejection.no_cutting_configuration)
+        raise Rejected(Rejection.no_cutting_configuration)
     ompl_seed = int(rng.integers(1, 2**31 - 1))
     for g in sorted(goals, key=lambda g: float(np.linalg.norm(g - start))):
         if _motion_free(world, start, g):
             return np.stack([start, g]), {"method": "direct", "goals": len(goals)}
     raw = _rrt_connect(world, start, goals, ompl_seed)
     if raw is None:
-        raise _Reject(Rejection.no_path)
+        raise Rejected(Rejection.no_path)
     raw[0] = start
     path = shortcut(shortcut(raw, lambda a, b: _motion_free(world, a, b))[::-1],
                     lambda a, b: _motion_free(world, a, b))[::-1]
@@ -865,23 +867,23 @@ def _attempt(rng, regime: Regime, layout: Layout, scene_id: str, robot: str,
     draw = LAYOUT_BUILDERS[layout](rng, task)
     obstacles = _regime_obstacles(rng, regime, layout, task, draw)
     q0 = _start(rng, spec)
-    base = _round(_scene_dict(scene_id, robot, q0, task, draw.main, obstacles))
+    base = round_floats(scene_dict(scene_id, robot, q0, task, draw.main, obstacles))
     with World(Scene.model_validate(base)) as world:
-        drop = set(_start_clear(world, np.asarray(base["start_joints"])))
+        drop = set(start_clear(world, np.asarray(base["start_joints"])))
     base["obstacles"] = [ob for i, ob in enumerate(base["obstacles"]) if i not in drop]
     if regime is Regime.complex and sector_coverage(base["obstacles"], task.k, task.v_b1) < SECTORS:
-        raise _Reject(Rejection.sparse_clutter, "clutter near k stood where the arm starts")
+        raise Rejected(Rejection.sparse_clutter, "clutter near k stood where the arm starts")
     with World(Scene.model_validate(base)) as world:
         path, how = solve(world, rng)
-    path = np.asarray(_round(path))
+    path = np.asarray(round_floats(path))
     extra = {"layout": layout.value, "regime": regime.value, "cutting_joints": path[-1].tolist(),
              "witness_path": path.tolist(), "solver": how, "start_dropped": len(drop),
              "rejected": sum(rejections.values()), "rejections": dict(sorted(rejections.items()))}
-    data = _round({**base, "generator": extra})
+    data = round_floats({**base, "generator": extra})
     scene = Scene.model_validate(data)
     reason = verify(scene, path)
     if reason is not None:
-        raise _Reject(Rejection.verification, reason)
+        raise Rejected(Rejection.verification, reason)
     return GeneratedScene(scene, extra["rejected"], path[-1], path, regime, layout,
                           dict(extra["rejections"]), data)
 
@@ -896,7 +898,7 @@ def generate_scene(rng: np.random.Generator, regime: Regime | str, scene_id: str
     for _ in range(MAX_REJECTIONS + 1):
         try:
             return _attempt(rng, regime, layout, scene_id, robot, rejections)
-        except _Reject as e:
+        except Rejected as e:
             rejections[e.kind.value] = rejections.get(e.kind.value, 0) + 1
     raise RuntimeError(f"{scene_id}: no valid scene after {MAX_REJECTIONS} rejections ({rejections})")
 
@@ -909,7 +911,7 @@ def scene_to_json(scene: Scene | dict) -> str:
     """The text written for a scene: sorted keys, floats rounded to `DECIMALS`, trailing newline. Pass the
     rounded dict the scene was validated from (`GeneratedScene.data`) so that the file is exactly what was
     verified (a `Scene` re-dumps box quaternions after normalisation)."""
-    data = scene if isinstance(scene, dict) else _round(scene.model_dump(mode="json"))
+    data = scene if isinstance(scene, dict) else round_floats(scene.model_dump(mode="json"))
     return json.dumps(data, sort_keys=True, indent=1) + "\n"
 
 

@@ -143,7 +143,8 @@ def test_auto_skips_the_agent_where_the_demonstrators_dry_run_did_not_reach(tmp_
 
 
 @pytest.mark.parametrize("options", [{"augment_share": 0.0}, {"augment_share": 1.0}, {"polish_s": 0.0},
-                                     {"polish_s": -0.1}, {"sampler_reserve_s": -0.1}, {"polish_draws": -1}])
+                                     {"polish_s": -0.1}, {"sampler_reserve_s": -0.1}, {"polish_draws": -1},
+                                     {"choice_share": 0.0}, {"choice_share": 1.5}])
 def test_auto_refuses_stage_limits_that_leave_nothing(options):
     with pytest.raises(ValueError, match=next(iter(options))):
         AutoPlanner(**options)

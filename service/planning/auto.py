@@ -4,9 +4,10 @@ Within one budget:
 
 1. **choice**: the cutting approach the augment agent observes (`service.agent.extension.chosen`, the
    demonstrator's `choose_approach`: hand clearance, IK reachability, then dry runs of its step rule in the
-   planning World), made first and memoised, so that the agent's first step finds it. It may take until
-   `stage_end` (`AUGMENT_SHARE` of a 2 s budget; shorter budgets keep `SAMPLER_RESERVE_S` for the sampler, down to
-   `AUGMENT_MIN_SHARE`) (`details.choice`: reached, dry_runs, truncated).
+   planning World), made first and memoised, so that the agent's first step finds it. It may take `CHOICE_SHARE`
+   of the budget, never past `stage_end` (where the augment stage ends: `AUGMENT_SHARE` of a 2 s budget; shorter
+   budgets keep `SAMPLER_RESERVE_S` for the sampler, down to `AUGMENT_MIN_SHARE`) (`details.choice`: reached,
+   dry_runs, truncated).
 2. **augment**: where the choice's dry run reached the cutting pose, the augment agent (`AugmentPlanner`: the SAC
    policy reconstructed with the retrieved experience) for at most `AUGMENT_STEPS` steps, until `stage_end`. Its
    success ends the plan (`details.stage = "augment"`): the learned agent's short, direct motion,
@@ -83,6 +84,22 @@ def stage_end(budget_s: float, share: float = AUGMENT_SHARE, sampler_reserve_s: 
     the sampler would keep under `sampler_reserve_s`, but never under `min_share` of it."""
     return max(min_share * budget_s, min(share * budget_s, budget_s - sampler_reserve_s))
 
+
+CHOICE_SHARE = 0.4
+"""Share of the budget the approach choice may use, never past the augment stage's end (`stage_end`): where it is
+cut short, the augment agent may still use the stage's rest if a dry run reached, and the sampler gets the rest.
+Until December 24, late night, the choice had the stage's whole share (0.6). A choice that runs long has seldom
+found anything: with 0.6, of the 15 choices past 0.8 s on the tuning splits below, 1 reached the cutting pose,
+and each of the others left the sampler 0.5-0.8 s. One command per split, 2 s (`runs/s21/cs.sh`, `cs2.sh`, not
+committed: `--planners 'auto[choice_share=0.6],auto,auto[choice_share=0.3]'`; v2 `experience` with
+`--leave-one-out`, the first 100 v2 `train` scenes, and the 40 + 40 scenes of `pickbrain scenes crops --seed 6 --out
+runs/crops-val`): every variant solved 100 % of every split. 0.6 / 0.4 gave the same count of augment,
+demonstration and sampler plans on all four (0.3 one demonstration fewer on `experience` and on crops complex) and
+the same median tool path (0.398 / 0.399, 0.385, 0.407, 0.324 m); choices past 1.1 s: 10 with 0.6, none with 0.4.
+Mean paths differ by the sampler's own clock-bound spread (experience-0063, whose choice no share bounded: 0.321
+and 0.749 m). On the crops test set the 0.6 share left the sampler 0.6 s on a scene AORRTC solves (README "Other
+crops"). Shorter budgets are bounded by `stage_end` first (at 1 s and below nothing changes)."""
+
 AUGMENT_STEPS = 30
 """Step limit of the augment stage (the augment planner alone has MAX_STEPS = 100). On the v2 `experience` split
 (two-fold cross-validation, module docstring) the augment agent solved 15 of 100 scenes: 9 within 28 steps (all
@@ -141,12 +158,13 @@ class AutoPlanner:
     name = "auto"
 
     def __init__(self, augment_share: float = AUGMENT_SHARE, sampler_reserve_s: float = SAMPLER_RESERVE_S,
-                 experience_goals: int = EXPERIENCE_GOALS,
+                 choice_share: float = CHOICE_SHARE, experience_goals: int = EXPERIENCE_GOALS,
                  augment_steps: int = AUGMENT_STEPS, sampler: str = SAMPLER, demonstration: bool = True,
                  dry_run_gate: bool = True, polish: bool = True, polish_s: float = POLISH_S,
                  polish_draws: int | None = POLISH_DRAWS, augment_restarts: int = 0, **sampler_options):
         """`augment_share`, `sampler_reserve_s`: where the choice and augment stages end (`stage_end`; a
-        `sampler_reserve_s` of 0 gives the share alone, as before December 24 late night); `demonstration`: a dry
+        `sampler_reserve_s` of 0 gives the share alone, as before December 24 late night); `choice_share`: the
+        budget's share after which the choice stops with what it has (never past that end); `demonstration`: a dry
         run of the choice that reached the cutting pose is the plan when the agent fails; `dry_run_gate`: the
         augment agent runs only where that dry run reached; `polish`: the augment and demonstration plans are
         shortened as the sampler's are (greedy, goal switching among the choice's cutting configurations, partial
@@ -158,6 +176,9 @@ class AutoPlanner:
         if not sampler_reserve_s >= 0.0:
             raise ValueError("sampler_reserve_s must be >= 0 (0: the share alone)")
         self.sampler_reserve_s = float(sampler_reserve_s)
+        if not 0.0 < choice_share <= 1.0:
+            raise ValueError("choice_share must lie in (0, 1]")
+        self.choice_share = float(choice_share)
         if not polish_s > 0.0:
             raise ValueError("polish_s must be positive (polish=False for the greedy pass alone)")
         if polish_draws is not None and polish_draws < 0:
@@ -180,7 +201,7 @@ class AutoPlanner:
         share_end = t0 + stage_end(float(budget_s), self.augment_share, self.sampler_reserve_s)
         world = context.world(scene)
         # the approach the augment agent observes (memoised: its first step finds it made)
-        choice = chosen(world, deadline=share_end)
+        choice = chosen(world, deadline=min(share_end, t0 + self.choice_share * float(budget_s)))
         timing = {"choice_stage": time.monotonic() - t0, "augment_stage": 0.0, "demonstration_stage": 0.0,
                   "sampler_stage": 0.0}
         details = {"choice": {"reached": choice.reached, "dry_runs": choice.dry_runs,

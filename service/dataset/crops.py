@@ -40,8 +40,8 @@ from typing import Callable
 import numpy as np
 
 from service.dataset.generator import (READY, START_NOISE, Regime, Rejected, Rejection, Task, capsule, orthonormal,
-                                       protected_ok, random_unit, round_floats, scene_dict, scene_rng,
-                                       scene_to_json, solve, sphere, start_clear, unit, verify)
+                                       protected_ok, random_unit, round_floats, run_tasks, scene_dict,
+                                       scene_rng, scene_to_json, solve, sphere, start_clear, unit, verify)
 from service.scene.geometry import matrix_to_quat
 from service.scene.models import Scene
 from service.scene.robots import ROBOTS
@@ -304,15 +304,7 @@ def generate_crops(seed: int = 5, out_dir: str | Path = "data/scenes-crops", cou
             progress(f"[{sum(s['count'] for s in stats.values())}/{len(tasks)}] {data['id']} {layout} "
                      f"({sum(rejections.values())} rejected)")
 
-    if workers <= 1:
-        for t in tasks:
-            record(_work(t))
-    else:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for res in pool.imap(_work, tasks, chunksize=1):
-                record(res)
+    run_tasks(_work, tasks, workers, record)
     manifest = {"format": FORMAT_MANIFEST, "seed": int(seed), "count": int(count), "regimes": stats}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     return manifest

@@ -917,6 +917,21 @@ def scene_to_json(scene: Scene | dict) -> str:
 
 # -- the split ----------------------------------------------------------------------------------------
 
+def run_tasks(work: Callable[[tuple], tuple], tasks: list[tuple], workers: int,
+              record: Callable[[tuple], None]) -> None:
+    """`record(work(task))` for every task, in order: in this process, or in `workers` spawned processes (`work` a
+    module-level function; each scene depends on its task alone, so the files are the same either way)."""
+    if workers <= 1:
+        for t in tasks:
+            record(work(t))
+        return
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(workers) as pool:
+        for res in pool.imap(work, tasks, chunksize=1):
+            record(res)
+
+
 def _work(task: tuple) -> tuple:
     seed, split, index, regime, robot = task
     scene_id = f"{split}-{index:04d}"
@@ -966,15 +981,7 @@ def generate_split(seed: int = 0, out_dir: str | os.PathLike = "data/scenes-v2",
             progress(f"[{done}/{len(tasks)}] {scene_id} {layout} ({sum(rejections.values())} rejected; "
                      f"{split}: {st['count']}/{counts[split]}, {sum(st['rejections'].values())} rejected)")
 
-    if workers <= 1:
-        for t in tasks:
-            record(_work(t))
-    else:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for res in pool.imap(_work, tasks, chunksize=1):
-                record(res)
+    run_tasks(_work, tasks, workers, record)
     manifest = {
         "format": FORMAT_MANIFEST,
         "seed": int(seed),

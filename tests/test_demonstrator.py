@@ -111,3 +111,19 @@ def test_a_wall_on_the_robot_side_turns_the_approach(walled_scene):
     assert check.success, check.message
     _, fixed = plan(walled_scene, choose=False)
     assert not fixed.success  # the wall does block the -x approach
+
+
+@pytest.mark.parametrize("planner", ["original", "augment"])
+def test_the_learned_planners_warm_up_builds_what_every_approach_choice_shares(open_scene, planner):
+    """The first approach choice of a process would otherwise pay for the candidate orientations (and the hand
+    proxy) inside its plan's budget; the planners' warm-up, which the service and the harness run before timed
+    plans, builds them."""
+    from service.agent import scripted
+    from service.planning.augment import AugmentPlanner
+    from service.planning.context import PlanContext
+    from service.planning.policy import OriginalPlanner
+
+    scripted._candidates.cache_clear()
+    planner_ = OriginalPlanner() if planner == "original" else AugmentPlanner()
+    planner_.warm_up(open_scene, PlanContext.local())
+    assert scripted._candidates.cache_info().currsize == 1

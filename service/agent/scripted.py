@@ -408,6 +408,13 @@ def _scored_candidates(world, frame: TargetFrame, aim: tuple[float, float, float
     return scored, cuts, poses, len(clear), ik_tried
 
 
+def warm_up(world) -> None:
+    """Build what every approach choice of this process shares, before a timed plan: the hand proxy of `world`'s
+    simulator client and the candidate orientations (the first choice of a process pays for them otherwise)."""
+    hand_proxy(world)
+    _candidates(THETAS, TILTS)
+
+
 def choose_approach(world, frame: TargetFrame | None = None, thetas=THETAS, tilts=TILTS,
                     pre_cut: float = PRE_CUT, max_dry_runs: int = MAX_DRY_RUNS, dry_steps: int = DRY_STEPS,
                     deadline: float | None = None, aims=AIMS) -> Choice:

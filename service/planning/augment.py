@@ -57,7 +57,7 @@ from typing import Any
 
 from service.agent.rollout import (MAX_STEPS, PATIENCE, RESTARTS, PolicyRollout, StepContext, StepDecision,
                                    check_restarts)
-from service.agent.scripted import AIMS
+from service.agent.scripted import AIMS, warm_up as warm_up_choice
 from service.experience.experience import Experience
 from service.fusion.reconstruct import FusionParams, reconstruct_action
 from service.scene.models import PlanResult, Scene
@@ -173,8 +173,10 @@ class AugmentPlanner:
         return AugmentChooser(context.policy(), experience, self.params), retrieved
 
     def warm_up(self, scene: Scene, context) -> None:
-        """Pay the one-off costs before the first timed plan: the actor, the base's index, the feature code."""
-        context.policy()
+        """Pay the one-off costs before the first timed plan: the actor, the base's index, the feature code, what
+        every approach choice shares (`scripted.warm_up`)."""
+        if context.policy().obs_extension == "approach":
+            warm_up_choice(context.world(scene))
         context.retrieve(scene)
 
     def plan(self, scene: Scene, *, budget_s: float = 2.0, seed: int = 0, context) -> PlanResult:

@@ -20,7 +20,7 @@ import numpy as np
 from service.agent.observation import EXTENSIONS, observe
 from service.agent.rollout import (MAX_STEPS, PATIENCE, RESTARTS, Chooser, PolicyRollout, check_restarts,
                                    policy_chooser)
-from service.agent.scripted import AIMS
+from service.agent.scripted import AIMS, warm_up as warm_up_choice
 from service.scene.models import PlanResult, Scene
 from service.sim.shortcut import SMOOTH_RESERVE_S, shortcut_result
 
@@ -57,10 +57,13 @@ class OriginalPlanner:
         return result
 
     def warm_up(self, scene: Scene, context) -> None:
-        """Pay the per-process costs (robot loading, first forward pass) before the first timed plan."""
+        """Pay the per-process costs (robot loading, first forward pass, what every approach choice shares) before
+        the first timed plan."""
         world = context.world(scene)
         policy = context.policy()
         # zeros for the extension (none: zero of them): the first forward pass is what is warmed, and the warm-up
-        # scene's approach choice would only cost time here
+        # scene's approach choice would only cost time here; its shared parts are built (`scripted.warm_up`)
         extra = np.zeros(EXTENSIONS[policy.obs_extension], np.float32)
         policy.act(observe(world, np.asarray(scene.start_joints, float), False, extra=extra))
+        if policy.obs_extension == "approach":
+            warm_up_choice(world)

@@ -88,3 +88,15 @@ def test_scenes_generate_refuses_a_bad_count(args, message):
     r = _pickbrain("scenes", "generate", "--split", "train", *args)
     assert r.returncode == 2 and message in r.stderr, r.stdout + r.stderr
     assert not (ROOT / "unused").exists()
+
+
+@pytest.mark.parametrize("args, message", [(["--count", "0", "--out", "unused"], "--count must be >= 1"),
+                                           (["--seed", "6"], "would rewrite the checked-in test set"),
+                                           (["--count", "5"], "would rewrite the checked-in test set")])
+def test_scenes_crops_refuses_to_rewrite_the_test_set(args, message):
+    """Refused before anything is written: data/scenes-crops is what its manifest says."""
+    before = (ROOT / "data" / "scenes-crops" / "manifest.json").read_text()
+    r = _pickbrain("scenes", "crops", *args)
+    assert r.returncode == 2 and message in r.stderr, r.stdout + r.stderr
+    assert not (ROOT / "unused").exists()
+    assert (ROOT / "data" / "scenes-crops" / "manifest.json").read_text() == before

@@ -52,7 +52,9 @@ def test_layouts_keep_their_own_geometry(batch):
     for reg in Regime:
         assert _azimuth_deg(by[reg, CropLayout.beside].k) >= 65 - 1e-6       # beside the robot: outside v2's 60 deg
         assert by[reg, CropLayout.pergola].k[2] >= 0.5 - 1e-6               # high, under a canopy
-        assert by[reg, CropLayout.tabletop].k[2] <= 0.45 + 0.06             # low, under the gutter's edge
+        # low, under the gutter's edge: k0 <= 0.45 m, the edge <= 8 cm above it, k >= 3 cm down a truss leaning
+        # at most 55 deg from gravity
+        assert by[reg, CropLayout.tabletop].k[2] <= 0.45 + 0.08 + 0.006 - 0.03 * math.cos(math.radians(55)) + 1e-6
         assert any(ob.kind == "box" and max(ob.half_extents) >= 0.4 - 1e-9
                    for ob in by[reg, CropLayout.tabletop].obstacles)        # the gutter
         assert any(ob.kind == "capsule" and ob.radius >= 0.03 - 1e-9

@@ -23,6 +23,8 @@ import time
 from pathlib import Path
 
 DEFAULT_OUT = "data/scenes-v2"
+CROPS_OUT, CROPS_SEED, CROPS_COUNT = "data/scenes-crops", 5, 40
+"""The checked-in other-crops test set and the command that made it."""
 
 
 def _generate(args) -> int:
@@ -64,6 +66,10 @@ def _crops(args) -> int:
 
     if args.count < 1:
         print(f"pickbrain scenes: --count must be >= 1, got {args.count}", file=sys.stderr)
+        return 2
+    if (args.seed, args.count) != (CROPS_SEED, CROPS_COUNT) and Path(args.out).resolve() == Path(CROPS_OUT).resolve():
+        print(f"pickbrain scenes: another --seed or --count would rewrite the checked-in test set in {CROPS_OUT}; "
+              "give --out", file=sys.stderr)
         return 2
     t0 = time.monotonic()
 
@@ -324,9 +330,9 @@ def register(sub) -> None:
     g.set_defaults(func=_generate)
 
     c = ss.add_parser("crops", help="write the other-crops probe set (service.dataset.crops)")
-    c.add_argument("--seed", type=int, default=5)
-    c.add_argument("--out", default="data/scenes-crops")
-    c.add_argument("--count", type=int, default=40, help="scenes per regime (layout i mod 5)")
+    c.add_argument("--seed", type=int, default=CROPS_SEED)
+    c.add_argument("--out", default=CROPS_OUT)
+    c.add_argument("--count", type=int, default=CROPS_COUNT, help="scenes per regime (layout i mod 5)")
     c.add_argument("--workers", type=int, default=1)
     c.set_defaults(func=_crops)
 

@@ -12,8 +12,8 @@ Layouts (`CropLayout`; scene i of a regime gets layout i mod 5):
 
 - `pergola` (kiwifruit): the fruit hangs 6-9 cm under an overhead canopy of canes and large leaves, k high
   (0.5-0.72 m); the arm comes from below and beside, under the leaves.
-- `tabletop` (strawberry): a raised gutter (a 0.8 m long box) beside k, trusses hanging over its edge, leaves above
-  it; k low (0.15-0.45 m).
+- `tabletop` (strawberry): a raised gutter (a 0.8 m long box) beside k, trusses hanging over its edge, the plant's
+  crown (the main branch b2, 5-8 cm behind the edge) and leaves above it; k low (about 0.16-0.52 m).
 - `spindle` (apple): a trunk of radius 3-5 cm 12-20 cm behind k, laterals, apples of radius 3.5-4.5 cm on spurs of
   3-4.5 cm.
 - `pepper` (sweet pepper): a stout stem 3-6 cm behind k, a short thick-set peduncle from a node, large leaves, a
@@ -21,8 +21,9 @@ Layouts (`CropLayout`; scene i of a regime gets layout i mod 5):
 - `beside`: branches at any orientation, leaves and fruits, with k beside the robot (azimuth 65-110 deg either
   side, 0.38-0.6 m out): outside both v2's and the foreign set's range.
 
-Regimes: `complex` adds clutter near k (fruits, leaves 4-8 cm from it by layout); `simple` keeps it 8 cm or more
-away. Every obstacle keeps `generator.PROTECT_CLEARANCE` from the fruit and the peduncle. Start: the ready pose or
+Regimes: `complex` adds clutter near k (by layout neighbouring fruits and leaves, 4-8 cm from it) to what `simple`
+draws, whose own elements (the gutter, a lateral, a neighbouring truss) may still pass 2-5 cm from k. Every obstacle
+keeps `generator.PROTECT_CLEARANCE` from the fruit and the peduncle. Start: the ready pose or
 the contract's example pose, plus U(-0.1, 0.1) rad per joint; obstacles the arm touches there are dropped
 (`generator.start_clear`). Scene i of regime r is drawn from `generator.scene_rng(seed, "crops-" + r, i)` alone and
 redrawn from the same stream on a rejection, so a set is identical on rerun.
@@ -39,9 +40,9 @@ from typing import Callable
 
 import numpy as np
 
-from service.dataset.generator import (READY, START_NOISE, Regime, Rejected, Rejection, Task, capsule, orthonormal,
-                                       protected_ok, random_unit, round_floats, run_tasks, scene_dict,
-                                       scene_rng, scene_to_json, solve, sphere, start_clear, unit, verify)
+from service.dataset.generator import (READY, Regime, Rejected, Rejection, Task, capsule, orthonormal, protected_ok,
+                                       random_unit, round_floats, run_tasks, scene_dict, scene_rng, scene_to_json,
+                                       solve, sphere, start_clear, start_pose, unit, verify)
 from service.scene.geometry import matrix_to_quat
 from service.scene.models import Scene
 from service.scene.robots import ROBOTS
@@ -130,7 +131,7 @@ def _tabletop(rng, complex_: bool) -> tuple[Task, dict, list[dict], int]:
     width, depth = rng.uniform(0.08, 0.12), rng.uniform(0.04, 0.08)
     edge = k0 + rng.uniform(0.05, 0.08) * UP - rng.uniform(0.01, 0.03) * out
     gutter = _box(edge - width * out - depth * UP, [0.4, width, depth], UP, along=along)
-    a = edge + 0.006 * UP + 0.006 * out  # the truss leaves the crown over the gutter's edge, clear of it
+    a = edge + 0.006 * UP + 0.006 * out  # the truss hangs over the gutter's edge, clear of it; b2 is the crown behind
     lean = math.radians(rng.uniform(20, 55))
     v = unit(math.sin(lean) * out - math.cos(lean) * UP)
     k = a + rng.uniform(0.03, 0.05) * v
@@ -236,9 +237,7 @@ def _attempt(rng, regime: Regime, layout: CropLayout, scene_id: str) -> dict:
     if not all(protected_ok(ob, task) for ob in obstacles[:required]):
         raise Rejected(Rejection.structure, "the layout's gutter or trunk grows into the fruit or peduncle")
     obstacles = [ob for ob in obstacles if protected_ok(ob, task)]
-    spec = ROBOTS["panda"]
-    q0 = np.clip(np.asarray(STARTS[int(rng.integers(len(STARTS)))]) + rng.uniform(-START_NOISE, START_NOISE, 7),
-                 spec.lower_array + 0.01, spec.upper_array - 0.01)
+    q0 = start_pose(rng, ROBOTS["panda"], STARTS[int(rng.integers(len(STARTS)))])
     base = round_floats(scene_dict(scene_id, "panda", q0, task, main, obstacles))
     with World(Scene.model_validate(base)) as world:
         drop = set(start_clear(world, np.asarray(base["start_joints"])))

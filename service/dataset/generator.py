@@ -629,7 +629,7 @@ def approach_angles_deg(k, z_tool) -> tuple[float, float]:
 # -- scene dicts ----------------------------------------------------------------------------------
 
 def scene_dict(scene_id: str, robot: str, q0, task: Task, main: dict, obstacles: list[dict],
-                extra: dict | None = None) -> dict:
+               extra: dict | None = None) -> dict:
     d = {"format": SCENE_FORMAT, "id": scene_id, "robot": robot, "start_joints": list(map(float, q0)),
          **task.fields(main), "obstacles": obstacles}
     if extra is not None:
@@ -652,8 +652,10 @@ def round_floats(obj):
     return obj
 
 
-def _start(rng, spec) -> np.ndarray:
-    q = np.asarray(READY.get(spec.name, spec.rest), float) + rng.uniform(-START_NOISE, START_NOISE, spec.dof)
+def start_pose(rng, spec, home=None) -> np.ndarray:
+    """`home` (dof,) (default: the robot's ready pose) plus U(-START_NOISE, START_NOISE) per joint, inside the limits."""
+    home = READY.get(spec.name, spec.rest) if home is None else home
+    q = np.asarray(home, float) + rng.uniform(-START_NOISE, START_NOISE, spec.dof)
     return np.clip(q, spec.lower_array + 0.01, spec.upper_array - 0.01)
 
 
@@ -866,7 +868,7 @@ def _attempt(rng, regime: Regime, layout: Layout, scene_id: str, robot: str,
     task = _sample_task(rng, layout)
     draw = LAYOUT_BUILDERS[layout](rng, task)
     obstacles = _regime_obstacles(rng, regime, layout, task, draw)
-    q0 = _start(rng, spec)
+    q0 = start_pose(rng, spec)
     base = round_floats(scene_dict(scene_id, robot, q0, task, draw.main, obstacles))
     with World(Scene.model_validate(base)) as world:
         drop = set(start_clear(world, np.asarray(base["start_joints"])))

@@ -4,7 +4,7 @@ Within one budget:
 
 1. **choice**: the cutting approach the augment agent observes (`service.agent.extension.chosen`, the
    demonstrator's `choose_approach`: hand clearance, IK reachability, then dry runs of its step rule in the
-   planning World), made first and memoised, so that the agent's first step finds it. It may take `CHOICE_SHARE`
+   planning World), made first and memoised, so that the agent's first step finds it. It may take `AUTO_CHOICE_SHARE`
    of the budget, never past `stage_end` (where the augment stage ends: `AUGMENT_SHARE` of a 2 s budget; shorter
    budgets keep `SAMPLER_RESERVE_S` for the sampler, down to `AUGMENT_MIN_SHARE`) (`details.choice`: reached,
    dry_runs, truncated).
@@ -85,10 +85,11 @@ def stage_end(budget_s: float, share: float = AUGMENT_SHARE, sampler_reserve_s: 
     return max(min_share * budget_s, min(share * budget_s, budget_s - sampler_reserve_s))
 
 
-CHOICE_SHARE = 0.4
+AUTO_CHOICE_SHARE = 0.4
 """Share of the budget the approach choice may use, never past the augment stage's end (`stage_end`): where it is
 cut short, the augment agent may still use the stage's rest if a dry run reached, and the sampler gets the rest.
-Until December 24, late night, the choice had the stage's whole share (0.6). A choice that runs long has seldom
+Until December 24, 23:00, the choice had the stage's whole share (0.6); the RL planners' own choice bound is
+`service.agent.rollout.CHOICE_SHARE`. A choice that runs long has seldom
 found anything: with 0.6, of the 15 choices past 0.8 s on the tuning splits below, 1 reached the cutting pose,
 and each of the others left the sampler 0.5-0.8 s. One command per split, 2 s (`runs/s21/cs.sh`, `cs2.sh`, not
 committed: `--planners 'auto[choice_share=0.6],auto,auto[choice_share=0.3]'`; v2 `experience` with
@@ -97,8 +98,7 @@ runs/crops-val`): every variant solved 100 % of every split. 0.6 / 0.4 gave the 
 demonstration and sampler plans on all four (0.3 one demonstration fewer on `experience` and on crops complex) and
 the same median tool path (0.398 / 0.399, 0.385, 0.407, 0.324 m); choices past 1.1 s: 10 with 0.6, none with 0.4.
 Mean paths differ by the sampler's own clock-bound spread (experience-0063, whose choice no share bounded: 0.321
-and 0.749 m). On the crops test set the 0.6 share left the sampler 0.6 s on a scene AORRTC solves (README "Other
-crops"). Shorter budgets are bounded by `stage_end` first (at 1 s and below nothing changes)."""
+and 0.749 m). Shorter budgets are bounded by `stage_end` first (up to 1.33 s nothing changes)."""
 
 AUGMENT_STEPS = 30
 """Step limit of the augment stage (the augment planner alone has MAX_STEPS = 100). On the v2 `experience` split
@@ -158,7 +158,7 @@ class AutoPlanner:
     name = "auto"
 
     def __init__(self, augment_share: float = AUGMENT_SHARE, sampler_reserve_s: float = SAMPLER_RESERVE_S,
-                 choice_share: float = CHOICE_SHARE, experience_goals: int = EXPERIENCE_GOALS,
+                 choice_share: float = AUTO_CHOICE_SHARE, experience_goals: int = EXPERIENCE_GOALS,
                  augment_steps: int = AUGMENT_STEPS, sampler: str = SAMPLER, demonstration: bool = True,
                  dry_run_gate: bool = True, polish: bool = True, polish_s: float = POLISH_S,
                  polish_draws: int | None = POLISH_DRAWS, augment_restarts: int = 0, **sampler_options):

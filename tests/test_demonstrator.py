@@ -114,10 +114,14 @@ def test_a_wall_on_the_robot_side_turns_the_approach(walled_scene):
 
 
 @pytest.mark.parametrize("planner", ["original", "augment"])
-def test_the_learned_planners_warm_up_builds_what_every_approach_choice_shares(open_scene, planner):
+@pytest.mark.parametrize("model, built", [("models/actor.pt", 1), ("models/actor-v2-20d.pt", 0)])
+def test_the_learned_planners_warm_up_builds_what_every_approach_choice_shares(open_scene, planner, model, built):
     """The first approach choice of a process would otherwise pay for the candidate orientations (and the hand
     proxy) inside its plan's budget; the planners' warm-up, which the service and the harness run before timed
-    plans, builds them."""
+    plans, builds them where the actor observes the approach (the shipped one), and not for a 20-D actor, which
+    never chooses one."""
+    from pathlib import Path
+
     from service.agent import scripted
     from service.planning.augment import AugmentPlanner
     from service.planning.context import PlanContext
@@ -125,5 +129,5 @@ def test_the_learned_planners_warm_up_builds_what_every_approach_choice_shares(o
 
     scripted._candidates.cache_clear()
     planner_ = OriginalPlanner() if planner == "original" else AugmentPlanner()
-    planner_.warm_up(open_scene, PlanContext.local())
-    assert scripted._candidates.cache_info().currsize == 1
+    planner_.warm_up(open_scene, PlanContext.local(Path(__file__).resolve().parents[1] / model))
+    assert scripted._candidates.cache_info().currsize == built

@@ -28,6 +28,7 @@ import numpy as np
 
 from service.agent.observation import EXTENSIONS, approach_features, fan_features
 from service.agent.scripted import AIMS, Approach, Choice, aim_frame, choose_approach
+from service.agent.scripted import warm_up as warm_up_choice
 from service.lru import LRU
 from service.scene.frames import TargetFrame
 from service.scene.models import scene_digest
@@ -69,11 +70,24 @@ def forget_choices() -> None:
         _choices.clear()
 
 
+def _check_kind(kind: str) -> None:
+    if kind not in EXTENSIONS:
+        raise ValueError(f"unknown observation extension {kind!r}; known: {sorted(EXTENSIONS)}")
+
+
+def warm_up(kind: str, world) -> None:
+    """Build, before a timed plan, what every scene's extension of kind `kind` shares in this process: for
+    "approach" the approach choice's hand proxy and candidate orientations (`scripted.warm_up`); the other kinds
+    share nothing."""
+    _check_kind(kind)
+    if kind == "approach":
+        warm_up_choice(world)
+
+
 def scene_extension(kind: str, world, frame: TargetFrame, deadline: float | None = None) -> np.ndarray | None:
     """The scene's extension of kind `kind` as observed ((EXTENSIONS[kind],) float32), None for "none";
     `deadline` (time.monotonic()) bounds the approach choice (`chosen_approach`)."""
-    if kind not in EXTENSIONS:
-        raise ValueError(f"unknown observation extension {kind!r}; known: {sorted(EXTENSIONS)}")
+    _check_kind(kind)
     if kind == "none":
         return None
     if kind == "fan":

@@ -5,8 +5,8 @@ v2 generator (`service.dataset.generator`) covers tomato stems, trellis walls an
 deg of the robot's front; the foreign set is narrower still (k within +-30 deg). This module draws five other
 layouts, each by its own rules (sizes and shapes of its crop, not v2's), and keeps a scene only where v2's neutral
 solvability search (`generator.solve`: cutting configurations over the whole circle of approaches, a straight
-motion or count-terminated RRT-Connect) finds a path that `generator.verify` accepts. Nothing is tuned on these
-scenes: they are a test set, reported beside the others (README "Other crops").
+motion or count-terminated RRT-Connect) finds a path that `generator.verify` accepts (`generator.witnessed`).
+Nothing is tuned on these scenes: they are a test set, reported beside the others (README "Other crops").
 
 Layouts (`CropLayout`; scene i of a regime gets layout i mod 5):
 
@@ -25,7 +25,7 @@ Regimes: `complex` adds clutter near k (by layout neighbouring fruits and leaves
 draws, whose own elements (the gutter, a lateral, a neighbouring truss) may still pass 2-5 cm from k. Every obstacle
 keeps `generator.PROTECT_CLEARANCE` from the fruit and the peduncle. Start: the ready pose or
 the contract's example pose, plus U(-0.1, 0.1) rad per joint; obstacles the arm touches there are dropped
-(`generator.start_clear`). Scene i of regime r is drawn from `generator.scene_rng(seed, "crops-" + r, i)` alone and
+(`generator.clear_start`). Scene i of regime r is drawn from `generator.scene_rng(seed, "crops-" + r, i)` alone and
 redrawn from the same stream on a rejection, so a set is identical on rerun.
 
     pickbrain scenes crops [--seed 5] [--count 40] [--out data/scenes-crops]
@@ -40,11 +40,10 @@ from typing import Callable
 
 import numpy as np
 
-from service.dataset.generator import (READY, Regime, Rejected, Rejection, Task, capsule, orthonormal, protected_ok,
-                                       random_unit, round_floats, run_tasks, scene_dict, scene_rng, scene_to_json,
-                                       solve, sphere, start_clear, start_pose, unit, verify)
+from service.dataset.generator import (READY, Regime, Rejected, Rejection, Task, capsule, clear_start, orthonormal,
+                                       protected_ok, random_unit, round_floats, run_tasks, scene_dict, scene_rng,
+                                       scene_to_json, sphere, start_pose, unit, witnessed)
 from service.scene.geometry import matrix_to_quat
-from service.scene.models import Scene
 from service.scene.robots import ROBOTS
 
 FORMAT_MANIFEST = "pickbrain.crops-manifest/1"
@@ -231,28 +230,17 @@ LAYOUTS = tuple(CropLayout)
 
 
 def _attempt(rng, regime: Regime, layout: CropLayout, scene_id: str) -> dict:
-    from service.sim.world import World
-
     task, main, obstacles, required = LAYOUT_BUILDERS[layout](rng, regime is Regime.complex)
     if not all(protected_ok(ob, task) for ob in obstacles[:required]):
         raise Rejected(Rejection.structure, "the layout's gutter or trunk grows into the fruit or peduncle")
     obstacles = [ob for ob in obstacles if protected_ok(ob, task)]
     q0 = start_pose(rng, ROBOTS["panda"], STARTS[int(rng.integers(len(STARTS)))])
     base = round_floats(scene_dict(scene_id, "panda", q0, task, main, obstacles))
-    with World(Scene.model_validate(base)) as world:
-        drop = set(start_clear(world, np.asarray(base["start_joints"])))
+    drop = clear_start(base)
     if drop & set(range(required)):
         raise Rejected(Rejection.structure, "the arm starts in the layout's gutter or trunk")
-    base["obstacles"] = [ob for i, ob in enumerate(base["obstacles"]) if i not in drop]
-    with World(Scene.model_validate(base)) as world:
-        path, how = solve(world, rng)
-    path = np.asarray(round_floats(path))
-    data = round_floats({**base, "generator": {
-        "name": "crops", "layout": layout.value, "regime": regime.value, "cutting_joints": path[-1].tolist(),
-        "witness_path": path.tolist(), "solver": how, "start_dropped": len(drop)}})
-    reason = verify(Scene.model_validate(data), path)
-    if reason is not None:
-        raise Rejected(Rejection.verification, reason)
+    data, _, _ = witnessed(base, rng, {"name": "crops", "layout": layout.value, "regime": regime.value,
+                                       "start_dropped": len(drop)})
     return data
 
 

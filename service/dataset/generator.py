@@ -659,7 +659,7 @@ def start_pose(rng, spec, home=None) -> np.ndarray:
     return np.clip(q, spec.lower_array + 0.01, spec.upper_array - 0.01)
 
 
-def start_clear(world, q0) -> list[int]:
+def _start_clear(world, q0) -> list[int]:
     """Indices (into scene.obstacles) of the obstacles within START_CLEARANCE of the robot at q0;
     Rejected when the main branch is."""
     index = {b: i - 1 for i, b in enumerate(world.obstacle_bodies)}  # the main branch is body 0 -> -1
@@ -860,34 +860,51 @@ def verify(scene: Scene, witness_path) -> str | None:
 
 # -- one scene ----------------------------------------------------------------------------------------
 
-def _attempt(rng, regime: Regime, layout: Layout, scene_id: str, robot: str,
-             rejections: dict[str, int]) -> GeneratedScene:
+def clear_start(base: dict) -> set[int]:
+    """Drop from the rounded scene dict `base`, in place, the obstacles within START_CLEARANCE of the robot at its
+    start -> their indices among the obstacles as drawn; Rejected when the main branch is there."""
     from service.sim.world import World
 
+    with World(Scene.model_validate(base)) as world:
+        drop = set(_start_clear(world, np.asarray(base["start_joints"])))
+    base["obstacles"] = [ob for i, ob in enumerate(base["obstacles"]) if i not in drop]
+    return drop
+
+
+def witnessed(base: dict, rng, extra: dict) -> tuple[dict, Scene, np.ndarray]:
+    """Keep the rounded scene dict `base` only where it is solvable: a witness path (`solve`), rounded, written with
+    `extra` into the scene's `generator` field, and the written scene verified (`verify`) -> (its dict, its Scene,
+    the path (n, dof)); Rejected otherwise."""
+    from service.sim.world import World
+
+    with World(Scene.model_validate(base)) as world:
+        path, how = solve(world, rng)
+    path = np.asarray(round_floats(path))
+    data = round_floats({**base, "generator": {**extra, "cutting_joints": path[-1].tolist(),
+                                               "witness_path": path.tolist(), "solver": how}})
+    scene = Scene.model_validate(data)
+    reason = verify(scene, path)
+    if reason is not None:
+        raise Rejected(Rejection.verification, reason)
+    return data, scene, path
+
+
+def _attempt(rng, regime: Regime, layout: Layout, scene_id: str, robot: str,
+             rejections: dict[str, int]) -> GeneratedScene:
     spec = ROBOTS[robot]
     task = _sample_task(rng, layout)
     draw = LAYOUT_BUILDERS[layout](rng, task)
     obstacles = _regime_obstacles(rng, regime, layout, task, draw)
     q0 = start_pose(rng, spec)
     base = round_floats(scene_dict(scene_id, robot, q0, task, draw.main, obstacles))
-    with World(Scene.model_validate(base)) as world:
-        drop = set(start_clear(world, np.asarray(base["start_joints"])))
-    base["obstacles"] = [ob for i, ob in enumerate(base["obstacles"]) if i not in drop]
+    drop = clear_start(base)
     if regime is Regime.complex and sector_coverage(base["obstacles"], task.k, task.v_b1) < SECTORS:
         raise Rejected(Rejection.sparse_clutter, "clutter near k stood where the arm starts")
-    with World(Scene.model_validate(base)) as world:
-        path, how = solve(world, rng)
-    path = np.asarray(round_floats(path))
-    extra = {"layout": layout.value, "regime": regime.value, "cutting_joints": path[-1].tolist(),
-             "witness_path": path.tolist(), "solver": how, "start_dropped": len(drop),
-             "rejected": sum(rejections.values()), "rejections": dict(sorted(rejections.items()))}
-    data = round_floats({**base, "generator": extra})
-    scene = Scene.model_validate(data)
-    reason = verify(scene, path)
-    if reason is not None:
-        raise Rejected(Rejection.verification, reason)
-    return GeneratedScene(scene, extra["rejected"], path[-1], path, regime, layout,
-                          dict(extra["rejections"]), data)
+    kinds = dict(sorted(rejections.items()))
+    data, scene, path = witnessed(base, rng, {"layout": layout.value, "regime": regime.value,
+                                              "start_dropped": len(drop), "rejected": sum(kinds.values()),
+                                              "rejections": kinds})
+    return GeneratedScene(scene, sum(kinds.values()), path[-1], path, regime, layout, dict(kinds), data)
 
 
 def generate_scene(rng: np.random.Generator, regime: Regime | str, scene_id: str, robot: str = "panda",

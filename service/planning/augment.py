@@ -55,9 +55,10 @@ import dataclasses
 import time
 from typing import Any
 
+from service.agent.extension import warm_up as warm_up_extension
 from service.agent.rollout import (MAX_STEPS, PATIENCE, RESTARTS, PolicyRollout, StepContext, StepDecision,
                                    check_restarts)
-from service.agent.scripted import AIMS, warm_up as warm_up_choice
+from service.agent.scripted import AIMS
 from service.experience.experience import Experience
 from service.fusion.reconstruct import FusionParams, reconstruct_action
 from service.scene.models import PlanResult, Scene
@@ -174,9 +175,8 @@ class AugmentPlanner:
 
     def warm_up(self, scene: Scene, context) -> None:
         """Pay the one-off costs before the first timed plan: the actor, the base's index, the feature code, what
-        every approach choice shares (`scripted.warm_up`)."""
-        if context.policy().obs_extension == "approach":
-            warm_up_choice(context.world(scene))
+        every approach choice shares (`extension.warm_up`)."""
+        warm_up_extension(context.policy().obs_extension, context.world(scene))
         context.retrieve(scene)
 
     def plan(self, scene: Scene, *, budget_s: float = 2.0, seed: int = 0, context) -> PlanResult:

@@ -17,10 +17,11 @@ import time
 
 import numpy as np
 
+from service.agent.extension import warm_up as warm_up_extension
 from service.agent.observation import EXTENSIONS, observe
 from service.agent.rollout import (MAX_STEPS, PATIENCE, RESTARTS, Chooser, PolicyRollout, check_restarts,
                                    policy_chooser)
-from service.agent.scripted import AIMS, warm_up as warm_up_choice
+from service.agent.scripted import AIMS
 from service.scene.models import PlanResult, Scene
 from service.sim.shortcut import SMOOTH_RESERVE_S, shortcut_result
 
@@ -62,8 +63,7 @@ class OriginalPlanner:
         world = context.world(scene)
         policy = context.policy()
         # zeros for the extension (none: zero of them): the first forward pass is what is warmed, and the warm-up
-        # scene's approach choice would only cost time here; its shared parts are built (`scripted.warm_up`)
+        # scene's approach choice would only cost time here; its shared parts are built (`extension.warm_up`)
         extra = np.zeros(EXTENSIONS[policy.obs_extension], np.float32)
         policy.act(observe(world, np.asarray(scene.start_joints, float), False, extra=extra))
-        if policy.obs_extension == "approach":
-            warm_up_choice(world)
+        warm_up_extension(policy.obs_extension, world)

@@ -162,6 +162,23 @@ def test_known_cutting_configurations_start_the_goal_set_where_they_pass_its_tes
             assert w.is_cutting_pose(q) and valid(q)
 
 
+def test_known_configurations_alone_do_not_end_goal_sampling_at_its_soft_deadline(wall_scene):
+    """The approach choice's configurations can be out of a path's reach: past the soft deadline sampling goes on
+    until it found one of its own, unless `known_goals_suffice`."""
+    import time
+
+    with PLANNING.build(wall_scene) as w:
+        valid = lambda q: not w.in_collision(q)  # noqa: E731
+        t = time.perf_counter()
+        known = sample_cutting_goals(w, np.random.default_rng(0), t + 5.0, t + 5.0, OmplOptions(max_goals=1),
+                                     valid).goals
+        for suffice, expected in ((False, 2), (True, 1)):
+            t = time.perf_counter()
+            gs = sample_cutting_goals(w, np.random.default_rng(1), t, t + 5.0,
+                                      OmplOptions(max_goals=8, known_goals_suffice=suffice), valid, known=known)
+            assert gs.known == 1 and len(gs.goals) == expected, suffice
+
+
 def test_a_local_search_the_arm_cannot_follow_starts_afresh():
     """On experience-0035 (v2) with the shipped base's experience as hints, the local search around the least-blocked
     poses once drifted among poses the hand clears and no IK reaches: its first cutting configuration came after

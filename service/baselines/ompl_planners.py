@@ -135,6 +135,16 @@ class OmplOptions:
     """Share of the budget goal sampling may take once at least one goal was found."""
     goal_fraction_max: float = 0.6
     """Share of the budget goal sampling may take while none was found."""
+    known_goals_suffice: bool = False
+    """The soft deadline (`goal_fraction`) passes with known goals alone (`plan(..., goals=)`, `auto`'s approach
+    choice), as until December 25; False: it waits for one goal sampled here, up to `goal_fraction_max`, since the
+    known goals can be out of a path's reach (other crops' crops-simple-0034: the choice's 2 goals after 0.11 s, no
+    solution). On the tuning splits (December 25, `runs/s22/kg.sh`, not committed: `auto` with either value in one
+    command per split and budget, v2 `experience` `--leave-one-out`, the first 100 v2 `train`, the other crops'
+    seed-6 twin, 1 s and 2 s: 560 plans per value) those whose sampler searched with fewer than `max_goals` known
+    goals alone went from 6 to 1, success and median times unchanged (2 s: 100 / 100 / 100 / 100 % either way;
+    1 s: train 99 % either way, a different scene), the longest sampling 0.70 s where no goal was found beyond the
+    choice's (train-0017, solved)."""
     max_goals: int = 8
     """Stop goal sampling once this many distinct valid cutting configurations are found."""
     goal_min_separation: float = 0.1
@@ -490,7 +500,8 @@ def sample_cutting_goals(world: World, rng: np.random.Generator, soft_deadline: 
                          opts: OmplOptions, valid, hints: Sequence[CuttingPose] = (),
                          known: Sequence[np.ndarray] = ()) -> GoalSampling:
     """Valid cutting configurations of `world.scene` until `opts.max_goals` are found, `soft_deadline`
-    passes with at least one found, or `hard_deadline` passes (perf_counter times).
+    passes with at least one sampled here (or one known, with `opts.known_goals_suffice`), or `hard_deadline` passes
+    (perf_counter times).
 
     Poses are drawn from the World's goal region (`world.goal`, the checker's cutting-pose set): first a
     deterministic grid at its centre (tool at k, approach orthogonal to v_b1: theta every 30 deg, robot side first
@@ -524,10 +535,11 @@ def sample_cutting_goals(world: World, rng: np.random.Generator, soft_deadline: 
                 and all(np.linalg.norm(q - g) >= opts.goal_min_separation for g in goals)):
             goals.append(q)
     n_known = len(goals)
+    enough = n_known if opts.known_goals_suffice else n_known + 1  # goals that let the soft deadline pass
     try:
         while True:
             now = time.perf_counter()
-            if len(goals) >= opts.max_goals or now >= hard_deadline or (goals and now >= soft_deadline):
+            if len(goals) >= opts.max_goals or now >= hard_deadline or (len(goals) >= max(enough, 1) and now >= soft_deadline):
                 break
             i = stats["poses"]
             stats["poses"] += 1

@@ -22,7 +22,7 @@ followers run move by move in the planning World, at most MAX_STEPS moves:
 `planner_cut`'s and the pose followers' moves are checked at FOLLOW_MARGIN, the checker's 0 (`--follow-margin`);
 the planner plans at the World's margin (1 mm) and `choice` is the agents' own dry run at it. The planner's paths
 graze obstacles within that margin, and IK's 1 mm tolerance would refuse a retraced path for that alone
-(`--follow-margin 0.001`: README, "What was tried"). So the three are upper bounds of what the agents could do.
+(`--follow-margin 0.001`: docs/what-was-tried.md). So the three are upper bounds of what the agents could do.
 
 A follower stops at the cutting pose (success), after PATIENCE refused moves in a row (the step rule's variants;
 the pose followers at their first: the same command would be refused again) or at MAX_STEPS. For every refused

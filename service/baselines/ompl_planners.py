@@ -142,9 +142,9 @@ class OmplOptions:
     solution). On the tuning splits (December 25, `runs/s22/kg.sh`, not committed: `auto` with either value in one
     command per split and budget, v2 `experience` `--leave-one-out`, the first 100 v2 `train`, the other crops'
     seed-6 twin, 1 s and 2 s: 560 plans per value) those whose sampler searched with fewer than `max_goals` known
-    goals alone went from 6 to 1, success and median times unchanged (2 s: 100 / 100 / 100 / 100 % either way;
-    1 s: train 99 % either way, a different scene), the longest sampling 0.70 s where no goal was found beyond the
-    choice's (train-0017, solved)."""
+    goals alone went from 6 to 1, success unchanged (2 s: 100 / 100 / 100 / 100 % either way; 1 s: train 99 %
+    either way, a different scene) and median times within 0.03 s either way, the longest sampling 0.70 s where no
+    goal was found beyond the choice's (train-0017, solved)."""
     max_goals: int = 8
     """Stop goal sampling once this many distinct valid cutting configurations are found."""
     goal_min_separation: float = 0.1
@@ -535,11 +535,11 @@ def sample_cutting_goals(world: World, rng: np.random.Generator, soft_deadline: 
                 and all(np.linalg.norm(q - g) >= opts.goal_min_separation for g in goals)):
             goals.append(q)
     n_known = len(goals)
-    enough = n_known if opts.known_goals_suffice else n_known + 1  # goals that let the soft deadline pass
+    enough = max(1, n_known if opts.known_goals_suffice else n_known + 1)  # goals that let the soft deadline pass
     try:
         while True:
             now = time.perf_counter()
-            if len(goals) >= opts.max_goals or now >= hard_deadline or (len(goals) >= max(enough, 1) and now >= soft_deadline):
+            if len(goals) >= opts.max_goals or now >= hard_deadline or (len(goals) >= enough and now >= soft_deadline):
                 break
             i = stats["poses"]
             stats["poses"] += 1

@@ -144,7 +144,11 @@ class OmplOptions:
     seed-6 twin, 1 s and 2 s: 560 plans per value) those whose sampler searched with fewer than `max_goals` known
     goals alone went from 6 to 1, success unchanged (2 s: 100 / 100 / 100 / 100 % either way; 1 s: train 99 %
     either way, a different scene) and median times within 0.03 s either way, the longest sampling 0.70 s where no
-    goal was found beyond the choice's (train-0017, solved)."""
+    goal was found beyond the choice's (train-0017, solved). A second 1 s command on `train` with AORRTC
+    (`runs/s22/kg1-train`): 98 % with False, 100 % with True, AORRTC 98 %; neither of False's failures waited on
+    the rule: train-0017 had no known goals (its choice cut short; True failed it in the first command), and on
+    train-0020 both commands' False plans had the choice's 3 goals and found no path among 6 goals, while True's
+    choices, cut short, had supplied none."""
     max_goals: int = 8
     """Stop goal sampling once this many distinct valid cutting configurations are found."""
     goal_min_separation: float = 0.1

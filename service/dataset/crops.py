@@ -40,9 +40,9 @@ from typing import Callable
 
 import numpy as np
 
-from service.dataset.generator import (READY, Regime, Rejected, Rejection, Task, capsule, clear_start, orthonormal,
-                                       protected_ok, random_unit, round_floats, run_tasks, scene_dict, scene_rng,
-                                       scene_to_json, sphere, start_pose, unit, witnessed)
+from service.dataset.generator import (READY, Regime, Rejected, Rejection, Task, capsule, clear_start, fresh_dir,
+                                       orthonormal, protected_ok, random_unit, regenerate, round_floats, run_tasks,
+                                       scene_dict, scene_rng, scene_to_json, sphere, start_pose, unit, witnessed)
 from service.scene.geometry import matrix_to_quat
 from service.scene.robots import ROBOTS
 
@@ -250,13 +250,8 @@ def crop_scene(seed: int, regime: Regime | str, index: int) -> tuple[dict, dict[
     regime = Regime(regime)
     layout = LAYOUTS[index % len(LAYOUTS)]
     rng = scene_rng(seed, f"crops-{regime.value}", index)
-    rejections: dict[str, int] = {}
-    for _ in range(MAX_TRIES):
-        try:
-            return _attempt(rng, regime, layout, f"crops-{regime.value}-{index:04d}"), rejections
-        except Rejected as e:
-            rejections[e.kind.value] = rejections.get(e.kind.value, 0) + 1
-    raise RuntimeError(f"crops {regime.value} {index}: no valid scene after {MAX_TRIES} tries ({rejections})")
+    scene_id = f"crops-{regime.value}-{index:04d}"
+    return regenerate(lambda _: _attempt(rng, regime, layout, scene_id), MAX_TRIES, scene_id)
 
 
 def _work(task: tuple) -> tuple:
@@ -272,9 +267,7 @@ def generate_crops(seed: int = 5, out_dir: str | Path = "data/scenes-crops", cou
     out = Path(out_dir)
     regimes = (Regime.simple.value, Regime.complex.value)
     for r in regimes:
-        (out / r).mkdir(parents=True, exist_ok=True)
-        for old in (out / r).glob("*.json"):
-            old.unlink()
+        fresh_dir(out / r)
     tasks = [(int(seed), r, i) for r in regimes for i in range(int(count))]
     stats = {r: {"count": 0, "rejections": {}, "layouts": {}} for r in regimes}
 

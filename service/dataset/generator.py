@@ -67,7 +67,7 @@ import os
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, TypeVar
 
 import numpy as np
 
@@ -75,6 +75,8 @@ from service.scene.features import _segment_segment_dist2
 from service.scene.geometry import matrix_to_quat, quat_to_matrix
 from service.scene.models import SCENE_FORMAT, Scene
 from service.scene.robots import ROBOTS
+
+T = TypeVar("T")
 
 FORMAT_MANIFEST = "pickbrain.scenes-manifest/2"
 DECIMALS = 6
@@ -913,13 +915,21 @@ def generate_scene(rng: np.random.Generator, regime: Regime | str, scene_id: str
     regenerated from the same stream and counted by kind."""
     regime = Regime(regime)
     layout = Layout(layout) if layout is not None else LAYOUTS[int(rng.integers(len(LAYOUTS)))]
+    scene, _ = regenerate(lambda rejections: _attempt(rng, regime, layout, scene_id, robot, rejections),
+                          MAX_REJECTIONS + 1, scene_id)
+    return scene
+
+
+def regenerate(attempt: Callable[[dict[str, int]], T], tries: int, label: str) -> tuple[T, dict[str, int]]:
+    """`attempt(rejections)` until it returns, at most `tries` times, counting each `Rejected` by kind in
+    `rejections` (the attempt may record them); -> (its result, the counts). RuntimeError after `tries`."""
     rejections: dict[str, int] = {}
-    for _ in range(MAX_REJECTIONS + 1):
+    for _ in range(tries):
         try:
-            return _attempt(rng, regime, layout, scene_id, robot, rejections)
+            return attempt(rejections), rejections
         except Rejected as e:
             rejections[e.kind.value] = rejections.get(e.kind.value, 0) + 1
-    raise RuntimeError(f"{scene_id}: no valid scene after {MAX_REJECTIONS} rejections ({rejections})")
+    raise RuntimeError(f"{label}: no valid scene in {tries} tries ({rejections})")
 
 
 def scene_rng(seed: int, split: str, index: int) -> np.random.Generator:
@@ -951,6 +961,13 @@ def run_tasks(work: Callable[[tuple], tuple], tasks: list[tuple], workers: int,
             record(res)
 
 
+def fresh_dir(d: Path) -> None:
+    """`d` created if missing, its scene files (*.json) of an earlier run removed."""
+    d.mkdir(parents=True, exist_ok=True)
+    for old in d.glob("*.json"):
+        old.unlink()
+
+
 def _work(task: tuple) -> tuple:
     seed, split, index, regime, robot = task
     scene_id = f"{split}-{index:04d}"
@@ -976,10 +993,7 @@ def generate_split(seed: int = 0, out_dir: str | os.PathLike = "data/scenes-v2",
     counts = {s: sizes[s] if limit is None else min(limit, sizes[s]) for s in names}
     tasks = [(int(seed), s, i, SPLITS[s][0].value, robot) for s in names for i in range(counts[s])]
     for s in names:
-        d = out / s
-        d.mkdir(parents=True, exist_ok=True)
-        for old in d.glob("*.json"):
-            old.unlink()
+        fresh_dir(out / s)
     stats = {s: {"regime": SPLITS[s][0].value, "count": 0, "rejections": {}, "layouts": {}, "obstacles": 0,
                  "max_rejected": 0} for s in names}
     done = 0

@@ -73,9 +73,9 @@ from service.sim.world import MOTION_RESOLUTION, ExecStatus, Execution, World, i
 
 RESTARTS = 4
 """The RL planners' default number of restarts (module docstring); the training curve and `auto`'s augment stage
-use none. Chosen on tuning splits (README, "The original agent"): 2 on December 21 night; 4 since restarts go in along
-the choice's alternatives (v2 `experience`: original 71 -> 75 %, augment 74 -> 77 %; own validation 94 -> 95 % and
-94 -> 94 %)."""
+use none. Chosen on tuning splits (docs/history.md, "Restarts and aim points as measured on December 21"): 2 on
+December 21 night; 4 since restarts go in along the choice's alternatives (v2 `experience`: original 71 -> 75 %,
+augment 74 -> 77 %; own validation 94 -> 95 % and 94 -> 94 %)."""
 CHOICE_SHARE = 0.5
 """Share of the budget the approach choice (the "approach" extension) may take before it stops with what it has
 (`scripted.Choice.truncated`): the rollouts keep the rest."""

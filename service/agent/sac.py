@@ -56,6 +56,7 @@ import json
 import math
 import multiprocessing as mp
 import random
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -289,7 +290,10 @@ def _worker(rank: int, conn, scenes_dir: str, seed: int, max_steps: int, approac
             conn.send(obs)
         elif cmd == "demos":
             batches, successes = [], []
-            for i in arg["scenes"]:
+            for n, i in enumerate(arg["scenes"]):
+                if rank == 0 and n % 100 == 0:
+                    # the passes take minutes on a large pool: show the first worker's (the shards are of one size)
+                    print(f"demos: worker 0 at scene {n}/{len(arg['scenes'])}", file=sys.stderr, flush=True)
                 for p in range(arg["passes"]):
                     noise = 0.0 if p == 0 else arg["noise"]
 

@@ -153,7 +153,7 @@ AIMS = ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.
         (0.0, 0.0, -1.0))
 """Directions (in T_k, toward the robot first) of the aim points whose candidates `choose_approach` checks in turn,
 k itself first, while no dry run has reached the cutting pose (`Approach.aim`). Measured on the tuning splits with
-and without them in one command (README, "Aim points and alternative approaches")."""
+and without them in one command (docs/history.md, "Restarts and aim points as measured on December 21")."""
 AIM_COST = 10.0
 """Cost per metre of an aim point's distance from k."""
 AIM_IK = 12

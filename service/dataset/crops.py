@@ -233,7 +233,7 @@ def _attempt(rng, regime: Regime, layout: CropLayout, scene_id: str) -> dict:
     task, main, obstacles, required = LAYOUT_BUILDERS[layout](rng, regime is Regime.complex)
     if not all(protected_ok(ob, task) for ob in obstacles[:required]):
         raise Rejected(Rejection.structure, "the layout's gutter or trunk grows into the fruit or peduncle")
-    obstacles = [ob for ob in obstacles if protected_ok(ob, task)]
+    obstacles = obstacles[:required] + [ob for ob in obstacles[required:] if protected_ok(ob, task)]
     q0 = start_pose(rng, ROBOTS["panda"], STARTS[int(rng.integers(len(STARTS)))])
     base = round_floats(scene_dict(scene_id, "panda", q0, task, main, obstacles))
     drop = clear_start(base)

@@ -68,7 +68,7 @@ give the stage less (`stage_end`)."""
 SAMPLER_RESERVE_S = 0.8
 """Seconds of the budget the sampler stage keeps where the budget allows (`stage_end`): at 2 s the share binds
 (1.2 s either way), at 1 s the choice and the agent get 0.2 s instead of 0.6 s. On v2 `experience`
-(`--leave-one-out`, one command per budget, December 24 late night, README "`auto` at other budgets") `auto` with
+(`--leave-one-out`, one command per budget, December 24 late night, docs/auto-tuning.md) `auto` with
 the share alone solved 97-98 % at 1 s against AORRTC's 100 %: on two scenes a choice that reached nothing took its
 0.6 s and left the sampler 0.2 s."""
 

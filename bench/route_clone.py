@@ -341,7 +341,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             torch.save(fit_clone(np.concatenate(obs), np.concatenate(act)).state_dict(), model)
             results = list(pool.imap(_evaluate, [(p, model, round_ == 0) for p in evals]))
             records += [{"round": round_, **r} for r in results]
-            original = original or sum(r["original"] for r in results)
+            if round_ == 0:
+                original = sum(r["original"] for r in results)
             row = {"round": round_, "samples": samples, "eval_scenes": len(evals),
                    "eval_reached": sum(r["clone"] for r in results), "train_scenes": 0, "train_reached": 0}
             if round_ < args.rounds:

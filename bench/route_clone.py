@@ -11,7 +11,7 @@ imitates a planner's route round it, on complex scenes:
 
 1. Demonstrations: AORRTC plans each training scene (PLAN_BUDGET, seed 0, at PLAN_MARGIN so that its route keeps
    clear of what a retraced move grazes); its tool poses (`bench.transit.planner_poses`) are commanded move by move
-   in the agents' action space at the World's margin (`bench.transit`'s `poses` follower); every move of a
+   in the agents' action space at the World's margin (`bench.transit`'s `poses` follower, `follow_commands`); every move of a
    follower that reaches the cutting pose is a sample (observation, action).
 2. Observation (`route_observation`, OBS_DIM + CLUTTER_DIM): the paper's 20 values in T_k and the clutter around the
    tool, the signed distance to the nearest obstacle (main branch included) at a 3x3x3 grid of points
@@ -189,8 +189,8 @@ def _scene_world(path: str):
 
 def _demonstrate(path: str) -> dict:
     """Step 1 on one scene -> {"planned", "reached", "obs", "act", "route"} (samples and route only if reached)."""
-    from bench.transit import planner_poses, pose_action
-    from service.agent.observation import GAMMA, LAMBDA, action_to_world
+    from bench.transit import follow_commands, planner_poses, pose_action
+    from service.agent.observation import GAMMA, LAMBDA
     from service.planning.planners import get_planner
 
     scene, context, world, frame, obstacles = _scene_world(path)
@@ -202,20 +202,20 @@ def _demonstrate(path: str) -> dict:
     if not plan.success:
         return {"planned": False, "reached": False, "obs": [], "act": [], "route": []}
     poses, _ = planner_poses(world, np.asarray(plan.joint_path, float))
-    q = np.asarray(scene.start_joints, float)
     obs, act = [], []
-    for target in poses:
-        if world.is_cutting_pose(q):
-            break
-        a = pose_action(frame, world.fk(q), target, GAMMA, LAMBDA)
-        x = route_observation(world, q, False, frame, obstacles)
-        ex = world.execute(q, *action_to_world(frame, a), LAMBDA, GAMMA)
-        if not ex.valid:
-            break
+
+    def command(q, i, refused):
+        # the `poses` follower's command, recorded; a refused move ends the follower unreached (patience 1), so
+        # every sample of a follower that reached is a move it made
+        if i >= len(poses):
+            return None
+        a = pose_action(frame, world.fk(q), poses[i], GAMMA, LAMBDA)
+        x = route_observation(world, q, refused, frame, obstacles)
         obs.append(x)
         act.append(_label(a, x[10:14]))
-        q = np.asarray(ex.q, float)
-    reached = bool(world.is_cutting_pose(q))
+        return a
+
+    reached = follow_commands(world, command, None, 1, len(poses))["reached"]
     route = [np.concatenate([p.position, p.quaternion]).tolist() for p in poses]
     return {"planned": True, "reached": reached, "obs": obs if reached else [], "act": act if reached else [],
             "route": route if reached else []}

@@ -71,7 +71,7 @@ def _blocking_links(world, q0: np.ndarray, q1: np.ndarray) -> list[str]:
     return []
 
 
-def _run(world, command: Callable, hint: Callable | None, patience: int, max_steps: int) -> dict:
+def follow_commands(world, command: Callable, hint: Callable | None, patience: int, max_steps: int) -> dict:
     """Move by move from the start: command(q, i, refused) -> the action (7,) in T_k or None (nothing left to
     command), i counting the valid moves; hint(i) -> a configuration to seed a refused move's IK with, or None.
     -> {"reached", "moves", "refused", "links"}."""
@@ -176,15 +176,15 @@ def _follow_planner(world, frame, joint_path: np.ndarray, max_steps: int) -> dic
     cut = cutting_pose_from_local(frame.point_to_local(end.position), frame.quat_to_local(end.quaternion), world.goal)
     approach = scripted.Approach(cut.theta, cut.tilt, cut.psi, aim=tuple(cut.offset))
     view = scripted.aim_frame(frame, approach)
-    out["planner_cut"] = _run(world, lambda q, i, refused: scripted.scripted_action(
+    out["planner_cut"] = follow_commands(world, lambda q, i, refused: scripted.scripted_action(
         observe(world, q, refused, view), approach), None, PATIENCE, max_steps)
     poses, configs = planner_poses(world, joint_path)
 
     def command(q, i, refused):
         return None if i >= len(poses) else pose_action(frame, world.fk(q), poses[i], GAMMA, LAMBDA)
 
-    out["poses"] = _run(world, command, None, 1, max_steps)
-    out["poses_posture"] = _run(world, command, lambda i: configs[i] if i < len(configs) else None, 1, max_steps)
+    out["poses"] = follow_commands(world, command, None, 1, max_steps)
+    out["poses_posture"] = follow_commands(world, command, lambda i: configs[i] if i < len(configs) else None, 1, max_steps)
     return out
 
 
